@@ -5,14 +5,22 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from types import ModuleType
 
 from . import __version__, evaluate, logger
 from .errors import InputError
 
 NOT_YET = {
-    "map": ("build a semantic 3DGS map from a COLMAP project", "semantic splat mapping (issue 4)"),
     "localize": ("localize query images against a map", "the fine stage and localizer (issue 6)"),
 }
+
+
+def _add_module_command(subparsers: argparse._SubParsersAction, name: str, module: ModuleType, help_text: str) -> None:
+    """A subcommand backed by an hloc-style module: its docstring, ``add_arguments`` and ``run_from_args``."""
+    sub = subparsers.add_parser(name, help=help_text, description=module.__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    module.add_arguments(sub)
+    sub.set_defaults(run=module.run_from_args)
 
 
 def _convert_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -27,10 +35,7 @@ def _convert_parser(subparsers: argparse._SubParsersAction) -> None:
         ("triangulate", triangulation, "known-pose triangulation: add 3D points to a posed model"),
         ("synthetic", synthetic_scene, "generate the synthetic demo room (7-Scenes / 12-Scenes layouts)"),
     ):
-        sub = kinds.add_parser(name, help=help_text, description=module.__doc__,
-                               formatter_class=argparse.RawDescriptionHelpFormatter)
-        module.add_arguments(sub)
-        sub.set_defaults(run=module.run_from_args)
+        _add_module_command(kinds, name, module, help_text)
 
 
 def _not_yet(name: str, planned: str) -> Callable[[argparse.Namespace], None]:
@@ -48,16 +53,15 @@ def build_parser() -> argparse.ArgumentParser:
         sub = subparsers.add_parser(name, help=f"{help_text} [not implemented yet]",
                                     description=f"{help_text}. Not implemented yet: it comes with {planned}.")
         sub.set_defaults(run=_not_yet(name, planned))
-    ev = subparsers.add_parser("evaluate", help="median errors and recalls of a results file (hloc protocol)",
-                               description=evaluate.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    evaluate.add_arguments(ev)
-    ev.set_defaults(run=evaluate.run_from_args)
-    from . import demo
+    from . import build_map, demo, submaps
 
-    dm = subparsers.add_parser("demo", help="run the pipeline on a generated scene", description=demo.__doc__,
-                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    demo.add_arguments(dm)
-    dm.set_defaults(run=demo.run_from_args)
+    for name, module, help_text in (
+        ("map", build_map, "build a semantic 3DGS map (splats, submaps, retrieval model) from a COLMAP project"),
+        ("submaps", submaps, "(re)build the submaps of a map directory"),
+        ("evaluate", evaluate, "median errors and recalls of a results file (hloc protocol)"),
+        ("demo", demo, "run the pipeline on a generated scene"),
+    ):
+        _add_module_command(subparsers, name, module, help_text)
     return parser
 
 

@@ -13,7 +13,7 @@ from .conftest import shared_dataset
 @pytest.mark.parametrize(
     "argv",
     [[], ["convert"], ["convert", "7scenes"], ["convert", "12scenes"], ["convert", "colmap"],
-     ["convert", "triangulate"], ["convert", "synthetic"], ["map"], ["localize"], ["evaluate"], ["demo"]],
+     ["convert", "triangulate"], ["convert", "synthetic"], ["map"], ["submaps"], ["localize"], ["evaluate"], ["demo"]],
 )
 def test_every_command_has_help(argv, capsys):
     with pytest.raises(SystemExit) as e:
@@ -22,7 +22,7 @@ def test_every_command_has_help(argv, capsys):
     assert "usage: sgloc" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("command", ["map", "localize"])
+@pytest.mark.parametrize("command", ["localize"])
 def test_unimplemented_commands_say_so(command):
     with pytest.raises(SystemExit) as e:
         main([command, "--colmap", "x"])

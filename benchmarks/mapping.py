@@ -1,0 +1,139 @@
+"""Mapping benchmark: wall time, CPU time, peak memory, Gaussian count, held-out PSNR / SSIM and, on the demo
+scene, the identity mIoU of held-out views against the generator's instance ids. Prints a markdown table.
+
+Scenes:
+- ``demo``: the generated room (data_tools.synthetic_scene, 4 x 50 frames at 320x240, 7-Scenes layout) converted
+  to a COLMAP model with depth-backprojected points (data_tools.seven_scenes); mapped from every ``--every``-th
+  training frame. Identity mIoU: SplatMap.render(...)["instance"] of every held-out view against its
+  ``instance.png`` (nearest-resized), one Hungarian matching over all held-out views
+  (``segmentation.matched_miou_views``), so ids must also agree across views.
+- ``castle``: ../shared/datasets/castle_p19 (19 photos, GT poses), points from known-pose triangulation
+  (data_tools.triangulation, cached in the work folder), mapped at 384x256.
+
+Each map is built in a subprocess (``sgloc_colmap.mapping.main``), so peak memory is that run's own.
+
+    python benchmarks/mapping.py [--scenes demo castle] [--preset cpu] [--every 3] [--demo-iterations 1000]
+                                 [--iterations N] [--work-dir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CASTLE = ROOT.parent / "shared" / "datasets" / "castle_p19"
+
+RUNNER = """
+import json, resource, sys, time
+from sgloc_colmap.mapping import main
+args = json.loads(sys.argv[1])
+c0 = time.process_time()
+info = main(**args)
+info["cpu_seconds"] = time.process_time() - c0
+info["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print("RESULT " + json.dumps(info))
+"""
+
+
+def build_map(args: dict) -> tuple[dict, float]:
+    """Run mapping.main(**args) in a subprocess; returns (map.json plus cpu/peak memory, wall seconds)."""
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", RUNNER, json.dumps(args)], cwd=ROOT, stdout=subprocess.PIPE,
+                          text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise SystemExit(f"mapping failed ({proc.returncode}): {args}")
+    line = next(line for line in proc.stdout.splitlines() if line.startswith("RESULT "))
+    return json.loads(line[len("RESULT "):]), wall
+
+
+def prepare_demo(work: Path) -> tuple[Path, Path]:
+    from data_tools import seven_scenes, synthetic_scene
+
+    scene, converted = work / "demo_scene", work / "demo_converted"
+    if not (converted / "sfm").is_dir():
+        synthetic_scene.main(scene, layout="7scenes", num_train_seqs=3, num_test_seqs=1, frames_per_seq=50,
+                             overwrite=True)
+        seven_scenes.main(scene, converted)
+    return converted / "sfm", scene
+
+
+def prepare_castle(work: Path) -> tuple[Path, Path]:
+    from data_tools import triangulation
+
+    if not CASTLE.is_dir():
+        raise SystemExit(f"{CASTLE} not found")
+    model = work / "castle_triangulated"
+    if not (model / "points3D.bin").is_file() and not (model / "points3D.txt").is_file():
+        triangulation.main(CASTLE / "gt", CASTLE / "images", model)
+    return model, CASTLE / "images"
+
+
+def identity_miou(map_dir: Path, scene: Path) -> float:
+    """Matched mIoU of the rendered instances of the held-out views against the generator's instance ids."""
+    from sgloc_colmap.mapping import SplatMap
+    from sgloc_colmap.segmentation import matched_miou_views
+
+    splat_map = SplatMap.load(map_dir)
+    by_name = {im.name: im for im in splat_map.reference.images.values()}
+    preds, gts = [], []
+    for name in splat_map.info["images"]["heldout"]:
+        image = by_name[name]
+        camera = splat_map.reference.cameras[image.camera_id]
+        preds.append(splat_map.render(image.cam_from_world(), camera)["instance"].numpy())
+        gt = cv2.imread(str(scene / name.replace(".color.png", ".instance.png")), cv2.IMREAD_UNCHANGED)
+        gts.append(cv2.resize(gt, (camera.width, camera.height), interpolation=cv2.INTER_NEAREST).astype(np.int64))
+    return matched_miou_views(preds, gts)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work-dir", type=Path, default=ROOT / "outputs" / "bench_mapping")
+    parser.add_argument("--scenes", nargs="+", choices=("demo", "castle"), default=["demo", "castle"])
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--every", type=int, default=3, help="demo: map from every n-th training frame")
+    parser.add_argument("--iterations", type=int, default=None, help="castle: override the preset's iterations")
+    parser.add_argument("--demo-iterations", type=int, default=1000, help="demo: iterations (0: the preset's)")
+    args = parser.parse_args()
+    work = args.work_dir.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+
+    rows = []
+    for scene in args.scenes:
+        if scene == "demo":
+            model, images = prepare_demo(work)
+            run = {"every": args.every, "iterations": args.demo_iterations or None}
+        else:
+            model, images = prepare_castle(work)
+            run = {"max_side": 384, "iterations": args.iterations}
+        map_dir = work / f"map_{scene}"
+        info, wall = build_map({"colmap": str(model), "images": str(images), "out": str(map_dir),
+                                "preset": args.preset, "overwrite": True, **run})
+        miou = identity_miou(map_dir, images) if scene == "demo" else None
+        rows.append((scene, info, wall, miou))
+
+    load = os.getloadavg()[0]
+    print(f"\npreset {args.preset}, {os.cpu_count()} CPUs, load average at the end {load:.1f}\n")
+    print("| scene | views (train / held-out) | size | iterations | wall | CPU time | peak memory | Gaussians "
+          "| held-out PSNR | held-out SSIM | identity mIoU |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for scene, info, wall, miou in rows:
+        images, training, evaluation = info["images"], info["training"], info["evaluation"]
+        print(f"| {scene} | {len(images['train'])} / {len(images['heldout'])} | {images['width']}x{images['height']} "
+              f"| {training['iterations']} | {wall / 60:.1f} min | {info['cpu_seconds'] / 60:.1f} min "
+              f"| {info['peak_rss_mb'] / 1024:.2f} GB | {training['num_gaussians']:,} "
+              f"| {evaluation['heldout_psnr']:.2f} dB | {evaluation['heldout_ssim']:.3f} "
+              f"| {'-' if miou is None else f'{miou:.3f}'} |")
+
+
+if __name__ == "__main__":
+    main()

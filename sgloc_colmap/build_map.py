@@ -1,0 +1,97 @@
+"""``sgloc map``: the whole map of a COLMAP project, splats first, then submaps, then the retrieval model.
+
+    sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|gpu] [--max-side PX]
+              [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
+              [--submap-interval M] [--submap-side M] [--no-retrieval]
+
+Each stage is its own module (``mapping``, ``submaps``, ``retrieval``) with its own ``main``; this one chains them
+in the order the data flows. With ``--resume``, stages whose output is already complete are skipped, so an
+interrupted run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from . import logger, mapping
+from .mapping.splat_map import MAP_JSON
+from .retrieval import make_retrieval_conf, train_retrieval
+from .retrieval.storage import INFO as RETRIEVAL_INFO
+from .retrieval.storage import RETRIEVAL_DIR
+from .submaps import build_submaps, load_submaps, make_submap_conf
+from .submaps.storage import SUBMAPS_DIR, SUBMAPS_JSON
+
+
+def main(
+    colmap: str | Path,
+    images: str | Path,
+    out: str | Path,
+    preset: str | dict | None = None,
+    max_side: int | None = None,
+    iterations: int | None = None,
+    every: int | None = None,
+    image_list: str | Path | None = None,
+    seed: int | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    submaps: dict[str, Any] | None = None,
+    retrieval: dict[str, Any] | None = None,
+    train_retrieval_model: bool = True,
+    **mapping_overrides: Any,
+) -> dict[str, Any]:
+    """Build splats (:func:`sgloc_colmap.mapping.main`), submaps and the semantic retrieval model into ``out``.
+
+    Args:
+        colmap ... overwrite: as :func:`sgloc_colmap.mapping.main` (``mapping_overrides`` too).
+        submaps: :class:`sgloc_colmap.submaps.SubmapConf` fields; retrieval: ``RetrievalConf`` fields.
+        train_retrieval_model: False stops after the submaps (retrieval then ranks by global features).
+    Returns:
+        {"map": map.json contents, "num_submaps": int, "retrieval": retrieval.json contents or None}.
+    Raises:
+        InputError: bad input (configurations are checked before any stage runs).
+    """
+    out = Path(out)
+    # Validate the downstream configurations first: a typo must not cost a mapping run.
+    submap_conf, retrieval_conf = make_submap_conf(submaps), make_retrieval_conf(retrieval)
+    done = resume and (out / MAP_JSON).is_file() and (out / SUBMAPS_DIR / SUBMAPS_JSON).is_file()
+    if resume and (out / MAP_JSON).is_file():
+        logger.info(f"{out / MAP_JSON} exists: mapping done, resuming after it")
+        info = mapping.SplatMap.load(out).info
+    else:
+        info = mapping.main(colmap, images, out, preset, max_side, iterations, every, image_list, seed, resume,
+                            overwrite, **mapping_overrides)
+        done = False  # new splats: the submaps and the model of an older run no longer fit them
+    num_submaps = len(load_submaps(out) if done else build_submaps(out, submap_conf))
+    retrieval_info = None
+    if train_retrieval_model:
+        if done and (out / RETRIEVAL_DIR / RETRIEVAL_INFO).is_file():
+            logger.info("the retrieval model exists: nothing left to do")
+        else:
+            retrieval_info = train_retrieval(out, retrieval_conf, images)
+    return {"map": info, "num_submaps": num_submaps, "retrieval": retrieval_info}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    mapping.add_arguments(parser)
+    parser.add_argument("--submap-interval", type=float, default=None,
+                        help="metres between sampled submap poses (default: camera extent / 8)")
+    parser.add_argument("--submap-side", type=float, default=None,
+                        help="submap region cube side in metres (default: 3 x interval)")
+    parser.add_argument("--no-retrieval", action="store_true",
+                        help="stop after the submaps (no semantic retrieval model: retrieval ranks by global "
+                        "features)")
+
+
+def run_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    submaps = {k: v for k, v in (("interval", args.submap_interval), ("side", args.submap_side)) if v is not None}
+    return main(args.colmap, args.images, args.out, args.preset, args.max_side, args.iterations, args.every,
+                args.image_list, args.seed, args.resume, args.overwrite, submaps=submaps,
+                train_retrieval_model=not args.no_retrieval)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    run_from_args(parser.parse_args())

@@ -1,0 +1,134 @@
+"""Mapping configuration: one typed dataclass with the standard 3DGS / Gaussian Grouping defaults, named presets.
+
+Schedules (densification, opacity reset, SH ramp-up, identity training) are given as fractions of
+``iterations`` so that a preset stays consistent when ``--iterations`` changes; the GPU preset reproduces the
+INRIA 30k-iteration schedule (densify 500..15000 every 100, reset every 3000, SH degree +1 every 1000).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from ..conf import make_dataclass_conf
+from ..errors import InputError
+
+
+@dataclass
+class MappingConf:
+    # Data
+    max_side: int | None = None  # downscale training images so that their longer side is at most this
+    holdout_every: int = 8  # every n-th selected image (index % n == 0) is held out for evaluation
+    # Optimisation
+    iterations: int = 30_000
+    seed: int = 0
+    device: str = "auto"  # "auto": CUDA when available, else CPU
+    num_threads: int | None = None  # torch intra-op threads while mapping (None: torch's default)
+    backend: str | None = None  # renderer backend (None: sgloc_colmap.render's automatic choice)
+    sh_degree: int = 3
+    sh_increase_every: float = 1000 / 30_000  # fraction of iterations between SH degree increments
+    lambda_dssim: float = 0.2
+    random_background: bool = False
+    position_lr_init: float = 1.6e-4  # times the scene extent, as 3DGS
+    position_lr_final: float = 1.6e-6
+    feature_lr: float = 2.5e-3  # SH degree 0; higher degrees use feature_lr / 20
+    opacity_lr: float = 0.025
+    scaling_lr: float = 5e-3
+    rotation_lr: float = 1e-3
+    # Initialisation
+    init_opacity: float = 0.1
+    init_scale_neighbors: int = 3  # initial scale: RMS distance to this many nearest neighbours
+    max_init_points: int | None = None  # random subset of points3D when there are more
+    # Adaptive density control
+    densify_from: float = 500 / 30_000
+    densify_until: float = 15_000 / 30_000
+    densify_every: int = 100
+    densify_grad_threshold: float = 2e-4
+    percent_dense: float = 0.01  # clone below, split above this fraction of the scene extent
+    opacity_reset_every: float = 3000 / 30_000
+    min_opacity: float = 0.005
+    max_screen_size: float = 20.0  # pixels; prune larger Gaussians after the first opacity reset
+    max_world_size: float = 0.1  # fraction of the scene extent; same
+    max_gaussians: int = 3_000_000  # budget: densification never exceeds it
+    # Identities (Gaussian Grouping)
+    identity: bool = True
+    identity_dim: int = 16
+    identity_from: float = 0.0  # fraction of iterations after which masks are built and identities trained
+    identity_lr: float = 2.5e-3
+    classifier_lr: float = 5e-4
+    lambda_identity: float = 1.0  # 2D cross-entropy, divided by log(num classes) as Gaussian Grouping
+    lambda_3d: float = 2.0  # 3D KNN KL regulariser
+    reg3d_every: int = 2
+    reg3d_k: int = 5
+    reg3d_sample: int = 1000
+    segmenter: str | dict | None = None  # sgloc_colmap.segmentation.make_segmenter preset or conf (None: default)
+    association: dict | None = None  # overrides of sgloc_colmap.segmentation.AssociationConf
+    min_track_observations: int = 20  # images with fewer tracked points get rendered-depth pseudo observations
+    # Instance extraction and cleaning
+    min_confidence: float = 0.5  # classifier probability for a Gaussian to get an instance id
+    min_instance_gaussians: int = 20  # smaller instances are dropped
+    min_instance_cohesion: float = 0.3  # instances whose Gaussians mostly neighbour other instances are dropped
+    clean_k: int = 8
+    # Run
+    checkpoint_every: int = 1000
+    eval_every: int = 0  # held-out evaluation during training (0: only at the end)
+    log_every: int = 10  # progress-bar refresh
+
+    def validate(self) -> None:
+        """Raise InputError for values that cannot work."""
+        if self.iterations < 1:
+            raise InputError(f"iterations must be >= 1, got {self.iterations}")
+        if self.max_side is not None and self.max_side < 16:
+            raise InputError(f"max_side must be >= 16 pixels, got {self.max_side}")
+        if not 0 <= self.sh_degree <= 3:
+            raise InputError(f"sh_degree must be 0..3, got {self.sh_degree}")
+        if self.holdout_every < 2:
+            raise InputError(f"holdout_every must be >= 2, got {self.holdout_every}")
+        if self.max_gaussians < 1:
+            raise InputError(f"max_gaussians must be >= 1, got {self.max_gaussians}")
+        if self.checkpoint_every < 1:
+            raise InputError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+
+    def at(self, fraction: float) -> int:
+        """Iteration number of a schedule fraction."""
+        return int(round(fraction * self.iterations))
+
+    def every(self, fraction: float) -> int:
+        """Period in iterations of a schedule fraction (at least 1)."""
+        return max(1, self.at(fraction))
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The INRIA / Gaussian Grouping defaults at full resolution with the CUDA backend when gsplat is installed.
+    "gpu": {"max_side": 1600},
+    # Tuned for a 2-core CPU: low resolution, a short schedule, a small budget, SH degree 1.
+    "cpu": {
+        "max_side": 384,
+        "iterations": 2000,
+        "num_threads": 1,  # torch's small per-iteration ops gain nothing from threads that the renderer needs
+        "sh_degree": 1,
+        "sh_increase_every": 0.25,
+        "densify_from": 0.05,
+        "densify_until": 0.6,
+        "densify_every": 100,
+        "opacity_reset_every": 0.3,
+        "max_gaussians": 200_000,
+        "identity_from": 0.6,  # after the last densification and opacity reset: identities on settled geometry
+        "identity_lr": 0.025,  # 10x Gaussian Grouping's: identities get ~1000 instead of 30000 iterations
+        "classifier_lr": 0.005,
+        "reg3d_every": 5,
+        "checkpoint_every": 250,
+    },
+}
+
+
+def make_conf(preset: str | dict | MappingConf = "cpu", **overrides: Any) -> MappingConf:
+    """A MappingConf from a preset name (see PRESETS), a dict of fields or a MappingConf, plus overrides.
+
+    Overrides whose value is None are ignored, so that unset CLI options keep the preset's values.
+    """
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise InputError(f"unknown mapping preset {preset!r}; expected one of {', '.join(PRESETS)}")
+        preset = PRESETS[preset]
+    return make_dataclass_conf(MappingConf, preset, overrides, "mapping")

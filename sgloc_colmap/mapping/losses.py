@@ -1,0 +1,67 @@
+"""Photometric losses and image metrics: L1 + D-SSIM (3DGS, lambda 0.2), SSIM and PSNR.
+
+SSIM is the 3DGS reference implementation's (11x11 Gaussian window, sigma 1.5, zero padding, C1 = 0.01^2,
+C2 = 0.03^2) with a hand-written backward pass, as fused-ssim does on GPUs: the window is applied as two 1D
+passes over the five statistics at once, and the gradient is three more blurred maps. Autograd through the
+same formula costs about sixty full-image operations per iteration, more than the rasterizer on a CPU.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from kornia.filters import get_gaussian_kernel1d
+from torch import Tensor
+
+C1, C2 = 0.01**2, 0.03**2
+
+
+def _blur(maps: Tensor, kernel: Tensor) -> Tensor:
+    """Separable zero-padded Gaussian blur of [1, C, H, W] maps (self-adjoint: the kernel is symmetric)."""
+    c, k = maps.shape[1], kernel.shape[0]
+    maps = F.conv2d(maps, kernel.view(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, k // 2), groups=c)
+    return F.conv2d(maps, kernel.view(1, 1, k, 1).expand(c, 1, k, 1), padding=(k // 2, 0), groups=c)
+
+
+class _SSIM(torch.autograd.Function):
+    """Mean SSIM of x against y ([1, C, H, W]); differentiable w.r.t. x only."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, y: Tensor, kernel: Tensor) -> Tensor:
+        mu_x, mu_y, xx, yy, xy = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), kernel).chunk(5, dim=1)
+        mu_xy, mu_xx, mu_yy = mu_x * mu_y, mu_x * mu_x, mu_y * mu_y
+        a1, a2 = 2 * mu_xy + C1, 2 * (xy - mu_xy) + C2
+        b1, b2 = mu_xx + mu_yy + C1, (xx - mu_xx) + (yy - mu_yy) + C2
+        inv = 1.0 / (b1 * b2)
+        s = a1 * a2 * inv
+        # Partial derivatives of the SSIM map w.r.t. the blurred mu_x, E[x^2] and E[xy].
+        d_mu = 2 * mu_y * (a2 - a1) * inv - 2 * mu_x * s * (1.0 / b1 - 1.0 / b2)
+        ctx.save_for_backward(x, y, torch.cat([d_mu, -s / b2, 2 * a1 * inv], dim=1), kernel)
+        return s.mean()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        x, y, partials, kernel = ctx.saved_tensors
+        g_mu, g_xx, g_xy = _blur(partials * (grad / x.numel()), kernel).chunk(3, dim=1)
+        return g_mu + 2 * x * g_xx + y * g_xy, None, None
+
+
+def ssim(pred: Tensor, target: Tensor, window_size: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM of two HxWx3 images in [0, 1]; differentiable w.r.t. ``pred``."""
+    kernel = get_gaussian_kernel1d(window_size, sigma, dtype=pred.dtype, device=pred.device).reshape(-1)
+    x, y = pred.permute(2, 0, 1)[None].contiguous(), target.permute(2, 0, 1)[None].contiguous()
+    return _SSIM.apply(x, y.to(x.dtype), kernel)
+
+
+def photometric_loss(pred: Tensor, target: Tensor, lambda_dssim: float = 0.2) -> Tensor:
+    """``(1 - lambda) * L1 + lambda * (1 - SSIM)`` of HxWx3 images."""
+    l1 = (pred - target).abs().mean()
+    if lambda_dssim == 0:
+        return l1
+    return (1.0 - lambda_dssim) * l1 + lambda_dssim * (1.0 - ssim(pred, target))
+
+
+def psnr(pred: Tensor, target: Tensor) -> float:
+    """PSNR in dB of images in [0, 1] (any matching shapes); pred is clamped to [0, 1] first."""
+    mse = float(((pred.detach().clamp(0.0, 1.0) - target) ** 2).mean())
+    return float("inf") if mse == 0 else -10.0 * float(torch.log10(torch.tensor(mse)))

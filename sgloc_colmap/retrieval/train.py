@@ -1,0 +1,186 @@
+"""Training of the descriptor network on a map's own views: each view against the submap whose cube holds its
+camera centre (nearest centre on ties), with symmetric InfoNCE; then the submap index.
+
+Each batch pairs up to ``batch_size`` views (an epoch is split into batches of near-equal size) with their
+positive submaps, topped up with random other submaps to ``batch_size`` submaps. Adam with a cosine decay of the
+learning rate, for ``epochs`` epochs or at least ``min_steps`` updates. Writes ``MAP_DIR/retrieval/`` (see
+:mod:`.storage`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .. import logger
+from ..errors import InputError
+from ..segmentation import Segmenter, make_segmenter, resolve_segmenter_conf
+from ..submaps import MapViews, Submap, assign_to_cubes, cube_membership, load_submaps
+from .batching import ATTRIBUTES_3D, POINT_ATTRIBUTES, Augmentation, attributes_2d, batch_2d, batch_3d
+from .config import RetrievalConf, make_retrieval_conf
+from .encoders import InstanceEncoder, make_encoder, resolve_encoder_conf
+from .instances2d import Instances2D, extract_instances
+from .loss import symmetric_info_nce
+from .network import DescriptorNetwork
+from .storage import GlobalIndex, write_model
+
+
+def segmenter_conf(conf: RetrievalConf, map_info: dict[str, Any]) -> dict[str, Any]:
+    """The segmenter of ``conf``, else the one the map was built with (its "default" is our default)."""
+    choice = conf.segmenter or map_info.get("configuration", {}).get("segmenter")
+    try:
+        return resolve_segmenter_conf(None if choice == "default" else choice)
+    except ValueError as e:
+        raise InputError(f"retrieval segmenter: {e}") from None
+
+
+def describe_views(views: MapViews, segmenter: Segmenter, encoder: InstanceEncoder, conf: RetrievalConf
+                   ) -> list[Instances2D]:
+    """2D instances of every mapping view."""
+    return [extract_instances(views.load(v), v.camera, segmenter, encoder, conf.min_area, conf.max_instances_2d)
+            for v in tqdm(views.views, desc="2D instances", unit="view", mininterval=1.0)]
+
+
+def network_arguments(conf: RetrievalConf, appearance_dim: int) -> dict[str, Any]:
+    return {"attributes_2d": attributes_2d(appearance_dim), "attributes_3d": dict(ATTRIBUTES_3D),
+            "point_attributes": POINT_ATTRIBUTES, "dim": conf.dim, "hidden": conf.hidden, "heads": conf.heads,
+            "layers": conf.layers, "point_checkpoint": conf.point_checkpoint}
+
+
+def describe_submaps(network: DescriptorNetwork, submaps: list[Submap], conf: RetrievalConf,
+                     chunk: int = 64) -> np.ndarray:
+    """[S, dim] descriptors of submaps (no augmentation; zeros for empty submaps)."""
+    network.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(submaps), chunk):
+            attributes, mask = batch_3d(submaps[i:i + chunk], conf.max_instances_3d, conf.num_points)
+            out.append(network.encode_3d(attributes, mask).numpy())
+    return np.concatenate(out) if out else np.zeros((0, conf.dim), np.float32)
+
+
+def describe_images(network: DescriptorNetwork, sets: list[Instances2D], chunk: int = 64) -> np.ndarray:
+    """[N, dim] descriptors of 2D instance sets (zeros for sets without instances)."""
+    network.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(sets), chunk):
+            out.append(network.encode_2d(*batch_2d(sets[i:i + chunk])).numpy())
+    return np.concatenate(out) if out else np.zeros((0, network.dim), np.float32)
+
+
+def fit(network: DescriptorNetwork, sets: list[Instances2D], submaps: list[Submap], targets: np.ndarray,
+        membership: np.ndarray, conf: RetrievalConf) -> list[float]:
+    """Train ``network`` in place on (2D set i, submap targets[i]) pairs; returns the mean loss of each epoch.
+
+    Args:
+        targets: [N] positive submap index per set; membership: [N, S] bool, cubes holding each set's camera.
+    """
+    rng = np.random.default_rng(conf.seed)
+    augment = Augmentation(conf.instance_dropout, conf.color_jitter, rng)
+    optimizer = torch.optim.Adam(network.parameters(), lr=conf.lr)
+    batches_per_epoch = -(-len(sets) // conf.batch_size)
+    epochs = max(conf.epochs, -(-conf.min_steps // batches_per_epoch))
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, epochs * batches_per_epoch)
+    candidates = np.flatnonzero([bool(s.instances) for s in submaps])
+    losses = []
+    for _ in tqdm(range(epochs), desc="retrieval training", unit="epoch", mininterval=1.0):
+        network.train()
+        order, total = rng.permutation(len(sets)), 0.0
+        # Batches of near-equal size: a last batch of one or two views makes a noisy step that can collapse training.
+        for batch in np.array_split(order, batches_per_epoch):
+            positives = np.unique(targets[batch])
+            others = np.setdiff1d(candidates, positives)
+            extra = rng.choice(others, min(len(others), max(conf.batch_size - len(positives), 0)), replace=False)
+            columns = np.concatenate([positives, extra])
+            z2d = network.encode_2d(*batch_2d([sets[i] for i in batch], augment))
+            z3d = network.encode_3d(*batch_3d([submaps[j] for j in columns], conf.max_instances_3d,
+                                              conf.num_points, augment))
+            ignore = torch.from_numpy(membership[np.ix_(batch, columns)]) if conf.ignore_overlaps else None
+            local = torch.from_numpy(np.searchsorted(positives, targets[batch]))  # positives come first, sorted
+            loss = symmetric_info_nce(z2d, z3d, local, conf.tau, ignore)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            schedule.step()
+            total += float(loss.detach()) * len(batch)
+        losses.append(total / max(len(order), 1))
+    network.eval()
+    return losses
+
+
+def recall_at(scores: np.ndarray, correct: np.ndarray, ks: tuple[int, ...] = (1, 5)) -> dict[int, float]:
+    """Fraction of rows of ``scores`` [N, S] whose top-k holds a ``correct`` [N, S] column, per k."""
+    order = np.argsort(-scores, axis=1, kind="stable")
+    hits = np.take_along_axis(correct, order, axis=1)
+    return {k: float(hits[:, :k].any(axis=1).mean()) if len(hits) else float("nan") for k in ks}
+
+
+def train_retrieval(map_dir: str | Path, conf: RetrievalConf | dict | None = None,
+                    image_dir: str | Path | None = None) -> dict[str, Any]:
+    """Train the semantic retrieval model of a map directory that has submaps, and index its submaps.
+
+    Args:
+        map_dir: a map directory with ``submaps/`` (see :func:`sgloc_colmap.submaps.build_submaps`).
+        conf: a :class:`RetrievalConf`, a dict of its fields, or None for the defaults.
+        image_dir: the mapping images (default: the source folder recorded in ``map.json``).
+    Returns:
+        The contents of ``MAP_DIR/retrieval/retrieval.json`` (configuration and training statistics).
+    Raises:
+        InputError: no map or submaps, missing images, unusable configuration, or no view/submap pair to train on.
+    """
+    start = time.perf_counter()
+    conf = make_retrieval_conf(conf)
+    map_dir = Path(map_dir)
+    views = MapViews(map_dir, image_dir)
+    submaps = load_submaps(map_dir)
+    segmenter_full, encoder_full = segmenter_conf(conf, views.info), resolve_encoder_conf(conf.encoder)
+    encoder = make_encoder(encoder_full)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(conf.num_threads or threads)
+    torch.manual_seed(conf.seed)
+    try:
+        sets = describe_views(views, make_segmenter(segmenter_full), encoder, conf)
+        described = time.perf_counter()
+        centres = np.array([v.center for v in views.views])
+        submap_centres = np.array([s.center for s in submaps])
+        side = submaps[0].side if submaps else 0.0
+        membership = cube_membership(centres, submap_centres, side)
+        targets = assign_to_cubes(centres, submap_centres, side)
+        empty = np.array([not s.instances for s in submaps], bool)
+        usable = np.flatnonzero((targets >= 0) & np.array([len(s) > 0 for s in sets]) & ~empty[np.maximum(targets, 0)])
+        if len(usable) == 0:
+            raise InputError("no mapping view has both 2D instances and a submap with instances: nothing to train "
+                             "the retrieval model on (does the map have instances?)", map_dir)
+        if len(usable) < len(sets):
+            logger.warning(f"{len(sets) - len(usable)} of {len(sets)} mapping views are left out of retrieval "
+                           "training (no 2D instance, or their submap has no instance)")
+        arguments = network_arguments(conf, encoder.dim)
+        network = DescriptorNetwork(**arguments)
+        losses = fit(network, [sets[i] for i in usable], submaps, targets[usable], membership[usable], conf)
+        trained = time.perf_counter()
+        descriptors = describe_submaps(network, submaps, conf)
+        scores = describe_images(network, [sets[i] for i in usable]) @ descriptors.T
+        train_recall = recall_at(np.where(empty, -2.0, scores), membership[usable])
+    finally:
+        torch.set_num_threads(threads)
+    index = GlobalIndex([v.name for v in views.views], np.stack([s.global_feature for s in sets]), membership)
+    info = {
+        "configuration": dataclasses.asdict(conf), "segmenter": segmenter_full, "encoder": encoder_full,
+        "max_side": views.max_side, "num_submaps": len(submaps), "num_empty_submaps": int(empty.sum()),
+        "training": {"num_pairs": int(len(usable)), "epoch_losses": [round(x, 4) for x in losses],
+                     "describe_seconds": round(described - start, 2), "train_seconds": round(trained - described, 2),
+                     "total_seconds": round(time.perf_counter() - start, 2),
+                     "train_recall@1": train_recall[1], "train_recall@5": train_recall[5]},
+    }
+    write_model(map_dir, network, arguments, descriptors, empty, index, info)
+    logger.info(f"Trained semantic retrieval on {len(usable)} view/submap pairs in "
+                f"{info['training']['train_seconds']} s "
+                f"(training recall@1 {train_recall[1]:.2f}, @5 {train_recall[5]:.2f})")
+    return info

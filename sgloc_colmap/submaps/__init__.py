@@ -1,0 +1,19 @@
+"""Submaps: cubes of the map centred on mapping poses sampled at a fixed interval, with their 3D instances.
+
+``build_submaps(map_dir, conf)`` builds and stores them in ``MAP_DIR/submaps/``, ``load_submaps(map_dir)`` reads
+them back; ``main`` / ``add_arguments`` / ``run_from_args`` are ``sgloc submaps MAP_DIR``. :class:`MapViews` gives
+the mapping views (poses, cameras, pixels) of a map directory.
+"""
+
+from .build import add_arguments, build_submaps, main, run_from_args
+from .config import SubmapConf, make_submap_conf
+from .sampling import assign_to_cubes, camera_centre, camera_extent, cube_membership, sample_positions
+from .storage import FORMAT_VERSION, load_submaps, read_submaps_info, write_submaps
+from .submap import Submap, SubmapInstance
+from .views import MapView, MapViews, read_map_info
+
+__all__ = [
+    "FORMAT_VERSION", "MapView", "MapViews", "Submap", "SubmapConf", "SubmapInstance", "add_arguments",
+    "assign_to_cubes", "build_submaps", "camera_centre", "camera_extent", "cube_membership", "load_submaps", "main",
+    "make_submap_conf", "read_map_info", "read_submaps_info", "run_from_args", "sample_positions", "write_submaps",
+]

@@ -1,0 +1,148 @@
+"""``sgloc submaps``: cut a map into submaps, cubes centred on mapping poses sampled at a fixed interval.
+
+    sgloc submaps MAP_DIR [--interval M] [--side M] [--context M] [--max-points N]
+
+Every mapping view (training and held-out) is a candidate centre; sampled in name order, kept centres are at
+least ``interval`` apart. A submap's region is the cube of side ``side`` on its centre (a pose there belongs to
+it); it keeps the instances with Gaussians inside the larger context cube of side ``context`` on the same
+centre (see :class:`.submap.SubmapInstance`). Writes ``MAP_DIR/submaps/`` (see :mod:`.storage`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import logger
+from ..errors import InputError
+from ..io import intrinsics_matrix
+from .config import SubmapConf, make_submap_conf
+from .sampling import camera_centre, camera_extent, cube_membership, sample_positions
+from .storage import load_submaps, write_submaps
+from .submap import Submap, SubmapInstance
+from .views import MapView, MapViews
+
+
+def map_gaussians(map_dir: Path) -> dict[str, np.ndarray]:
+    """Centres [N, 3], colours [N, 3], opacities [N] and instance ids [N] of a map's Gaussians (numpy, CPU)."""
+    from ..mapping import SplatMap  # the map's file formats are the mapping package's business
+
+    splat_map = SplatMap.load(map_dir)
+    return {"means": splat_map.splats.means.numpy().astype(np.float64), "rgb": splat_map.colors().numpy(),
+            "opacities": splat_map.splats.opacities.numpy(), "ids": splat_map.instance_ids.numpy()}
+
+
+def median_view_depth(views: list[MapView], means: np.ndarray, max_points: int = 20_000) -> float | None:
+    """Median over ``views`` of the median depth of the points [N, 3] each one sees (in its image, in front);
+    None when no view sees any. A fixed random subset of at most ``max_points`` points is used."""
+    if len(means) > max_points:
+        means = means[np.random.default_rng(0).choice(len(means), max_points, replace=False)]
+    depths = []
+    for view in views:
+        cam = means @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
+        cam = cam[cam[:, 2] > 1e-6]
+        uv = cam @ intrinsics_matrix(view.camera).T
+        u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        seen = (u >= 0) & (u <= view.camera.width) & (v >= 0) & (v <= view.camera.height)
+        if seen.any():
+            depths.append(np.median(cam[seen, 2]))
+    return float(np.median(depths)) if depths else None
+
+
+def submap_instances(cam_from_world: np.ndarray, context: float, gaussians: dict[str, np.ndarray],
+                     conf: SubmapConf, rng: np.random.Generator) -> list[SubmapInstance]:
+    """The instances of ``gaussians`` (already filtered to labelled, opaque ones) inside one context cube."""
+    inside = cube_membership(gaussians["means"], camera_centre(cam_from_world)[None], context)[:, 0]
+    ids, means, rgb = gaussians["ids"][inside], gaussians["means"][inside], gaussians["rgb"][inside]
+    instances = []
+    for instance in np.unique(ids):
+        rows = np.flatnonzero(ids == instance)
+        if len(rows) < conf.min_instance_gaussians:
+            continue
+        pick = np.sort(rng.choice(rows, conf.max_points, replace=False)) if len(rows) > conf.max_points else rows
+        centroid = cam_from_world[:3, :3] @ means[rows].mean(0) + cam_from_world[:3, 3]
+        instances.append(SubmapInstance(int(instance), means[pick].astype(np.float32), rgb[pick].astype(np.float32),
+                                        rgb[rows].mean(0).astype(np.float32), len(rows), centroid.astype(np.float32)))
+    return instances
+
+
+def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) -> list[Submap]:
+    """Build and store the submaps of a map directory (replacing any stored before).
+
+    Args:
+        map_dir: a map directory written by ``sgloc map``.
+        conf: a :class:`SubmapConf`, a dict of its fields, or None for the defaults.
+    Returns:
+        The submaps, in id order (as :func:`load_submaps` reads them back).
+    Raises:
+        InputError: not a map directory, or an unusable configuration.
+    """
+    start = time.perf_counter()
+    map_dir, conf = Path(map_dir), make_submap_conf(conf)
+    views = MapViews(map_dir).views
+    centres = np.array([v.center for v in views])
+    extent = camera_extent(centres)
+    interval = conf.interval or extent / conf.interval_divisions
+    if not interval > 0:
+        raise InputError("all mapping cameras are at one place: give the submap interval explicitly (--interval)",
+                         map_dir)
+    side = conf.side or conf.side_intervals * interval
+    gaussians = map_gaussians(map_dir)
+    keep = (gaussians["ids"] > 0) & (gaussians["opacities"] >= conf.min_opacity)
+    gaussians = {k: v[keep] for k, v in gaussians.items()}
+    if not keep.any():
+        logger.warning(f"{map_dir}: the map has no Gaussians with an instance: every submap is empty and semantic "
+                       "retrieval will fall back to global descriptors")
+    sampled = [views[i] for i in sample_positions(centres, interval)]
+    depth = median_view_depth(sampled, gaussians["means"])
+    context = conf.context or max(side, conf.context_depths * depth if depth else side)
+    submaps = []
+    for k, view in enumerate(sampled):
+        instances = submap_instances(view.cam_from_world, context, gaussians, conf,
+                                     np.random.default_rng([conf.seed, k]))
+        submaps.append(Submap(k, view.name, view.cam_from_world, side, context, instances))
+    empty = [s.id for s in submaps if not s.instances]
+    if empty and keep.any():
+        logger.warning(f"{len(empty)} of {len(submaps)} submaps have no instances (ids {empty[:10]}"
+                       f"{'...' if len(empty) > 10 else ''}): semantic retrieval ranks them by global descriptors")
+    info = {"configuration": dataclasses.asdict(conf), "interval": interval, "side": side, "context": context,
+            "camera_extent": extent, "median_view_depth": depth, "num_views": len(views)}
+    write_submaps(map_dir, submaps, info)
+    counts = [len(s.instances) for s in submaps]
+    logger.info(f"Wrote {len(submaps)} submaps (interval {interval:.3f} m, region side {side:.3f} m, context side "
+                f"{context:.3f} m, {np.mean(counts):.1f} instances each on average) "
+                f"in {time.perf_counter() - start:.1f} s")
+    return load_submaps(map_dir)
+
+
+def main(map_dir: str | Path, interval: float | None = None, side: float | None = None,
+         context: float | None = None, max_points: int | None = None,
+         conf: SubmapConf | dict | None = None) -> list[Submap]:
+    """``sgloc submaps``: :func:`build_submaps` with the CLI's overrides applied to ``conf``."""
+    return build_submaps(map_dir, make_submap_conf(conf, interval=interval, side=side, context=context,
+                                                   max_points=max_points))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("map_dir", type=Path, help="map directory written by `sgloc map` (MAP_DIR)")
+    parser.add_argument("--interval", type=float, default=None,
+                        help="metres between sampled poses (default: camera extent / 8)")
+    parser.add_argument("--side", type=float, default=None, help="region cube side in metres (default: 3 x interval)")
+    parser.add_argument("--context", type=float, default=None,
+                        help="context cube side in metres, where instances are gathered "
+                        "(default: 2 x median view depth)")
+    parser.add_argument("--max-points", type=int, default=None, help="points kept per instance point cloud")
+
+
+def run_from_args(args: argparse.Namespace) -> list[Submap]:
+    return main(args.map_dir, args.interval, args.side, args.context, args.max_points)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    run_from_args(parser.parse_args())

@@ -1,0 +1,99 @@
+"""The mapping views of a map directory: names, pinhole cameras and poses from ``reference/``, pixels from the
+source image folder recorded in ``map.json`` (undistorted and resized as mapping did).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from .. import logger
+from ..errors import InputError
+from ..io import load_image, load_reconstruction, matrix_from_rigid, registered_images, resize_image
+from .sampling import camera_centre
+
+MAP_JSON, REFERENCE = "map.json", "reference"  # the map directory layout of sgloc_colmap.mapping.splat_map
+
+
+@dataclass
+class MapView:
+    """One mapping view: ``camera`` is the PINHOLE camera at the map's training resolution, ``cam_from_world``
+    [4, 4] float64, ``heldout`` whether mapping kept it out of splat training."""
+
+    name: str
+    camera: pycolmap.Camera
+    cam_from_world: np.ndarray
+    heldout: bool
+
+    @property
+    def center(self) -> np.ndarray:
+        return camera_centre(self.cam_from_world)
+
+
+def read_map_info(map_dir: str | Path) -> dict[str, Any]:
+    """``map.json`` of a map directory (InputError when it is not one)."""
+    path = Path(map_dir) / MAP_JSON
+    if not path.is_file():
+        raise InputError(f"not a map directory (no {MAP_JSON}): build it with `sgloc map`", Path(map_dir))
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"corrupt map file: {e}", path)
+
+
+class MapViews:
+    """The views a map was built from, and their images.
+
+    Args:
+        map_dir: a map directory written by ``sgloc map``.
+        image_dir: where the images are (default: the source folder recorded in ``map.json``).
+    """
+
+    def __init__(self, map_dir: str | Path, image_dir: str | Path | None = None):
+        self.map_dir = Path(map_dir)
+        self.info = read_map_info(map_dir)
+        source = self.info.get("source", {})
+        self.image_dir = Path(image_dir if image_dir is not None else source.get("images", ""))
+        self.source_model = source.get("colmap")
+        heldout = set(self.info.get("images", {}).get("heldout", []))
+        reference = load_reconstruction(self.map_dir / REFERENCE)
+        self.views = [MapView(im.name, reference.cameras[im.camera_id], matrix_from_rigid(im.cam_from_world()),
+                              im.name in heldout) for im in registered_images(reference)]
+        if not self.views:
+            raise InputError("the map's reference model has no posed views", self.map_dir / REFERENCE)
+
+    @property
+    def max_side(self) -> int:
+        """Longer image side of the map's views (queries are resized to it)."""
+        return max(max(v.camera.width, v.camera.height) for v in self.views)
+
+    @functools.cached_property
+    def _source_cameras(self) -> dict[str, pycolmap.Camera] | None:
+        try:
+            model = load_reconstruction(self.source_model) if self.source_model else None
+        except InputError as e:
+            model = None
+            logger.warning(f"{e}: mapping images are only resized, not undistorted")
+        if model is None:
+            return None
+        return {im.name: model.cameras[im.camera_id] for im in model.images.values()}
+
+    def load(self, view: MapView) -> np.ndarray:
+        """HxWx3 float32 image of ``view`` at its camera's size, undistorted as mapping did.
+
+        Raises:
+            InputError: the image is missing or unreadable.
+        """
+        cameras = self._source_cameras
+        camera = cameras.get(view.name) if cameras else None
+        image, _ = load_image(self.image_dir / view.name, camera, max(view.camera.width, view.camera.height),
+                              undistort=camera is not None)
+        if image.shape[:2] != (view.camera.height, view.camera.width):
+            image, _ = resize_image(image, None, view.camera.width, view.camera.height)
+        return image

@@ -1,0 +1,72 @@
+"""`sgloc map` end to end: splats, then submaps, then the retrieval model; --resume skips finished stages."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+import sgloc_colmap.build_map as build_map
+import sgloc_colmap.mapping.trainer as trainer_module
+from sgloc_colmap.cli import main as cli_main
+from sgloc_colmap.errors import InputError
+from sgloc_colmap.retrieval import SemanticRetriever
+from sgloc_colmap.submaps import load_submaps
+
+from .test_mapping_pipeline import FAST, gt_mask_builder, write_project
+
+SMALL_RETRIEVAL = {"epochs": 4, "min_steps": 20, "dim": 32, "hidden": 32, "num_points": 8}
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    return write_project(tmp_path_factory.mktemp("build_map_project"))
+
+
+@pytest.fixture(scope="module")
+def built(project: dict, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("build_map") / "map"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trainer_module, "build_instance_masks", gt_mask_builder(project["gt"]))
+        result = build_map.main(project["colmap"], project["images"], out, preset="cpu", seed=1,
+                                submaps={"interval": 0.5}, retrieval=SMALL_RETRIEVAL, **FAST)
+    return out, result
+
+
+def test_map_has_all_stages(built: tuple[Path, dict]) -> None:
+    out, result = built
+    assert (out / "map.json").is_file() and (out / "submaps" / "submaps.json").is_file()
+    assert (out / "retrieval" / "retrieval.json").is_file()
+    submaps = load_submaps(out)
+    assert len(submaps) == result["num_submaps"] >= 2
+    assert result["map"]["training"]["iterations"] == FAST["iterations"]
+    assert result["retrieval"]["num_submaps"] == len(submaps)
+    retriever = SemanticRetriever.load(out)
+    assert retriever.unavailable is None  # the model fits these submaps
+
+
+def test_resume_skips_finished_stages(built: tuple[Path, dict], monkeypatch: pytest.MonkeyPatch) -> None:
+    out, _ = built
+    def fail(*args, **kwargs):
+        raise AssertionError("a finished stage ran again")
+    for name in ("build_submaps", "train_retrieval"):
+        monkeypatch.setattr(build_map, name, fail)
+    monkeypatch.setattr(build_map.mapping, "main", fail)
+    result = build_map.main("unused", "unused", out, resume=True)
+    assert result["num_submaps"] == len(load_submaps(out)) and result["retrieval"] is None
+    assert json.loads((out / "map.json").read_text())["format_version"] == 1
+
+
+def test_bad_configuration_fails_before_mapping(project: dict, tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(build_map.mapping, "main", lambda *a, **k: pytest.fail("mapping ran"))
+    with pytest.raises(InputError, match="unknown retrieval option"):
+        build_map.main(project["colmap"], project["images"], tmp_path / "m", retrieval={"epoch": 3})
+
+
+def test_cli_reports_bad_input(project: dict, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    code = cli_main(["map", "--colmap", str(project["colmap"]), "--images", str(tmp_path / "nowhere"),
+                     "--out", str(tmp_path / "map")])
+    assert code == 2 and "nowhere" in caplog.text
+    assert not (tmp_path / "map" / "map.json").exists()

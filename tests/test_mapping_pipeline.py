@@ -1,0 +1,389 @@
+"""End-to-end mapping on a tiny rendered scene: training, identities, resume, SplatMap, bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+import sgloc_colmap.mapping.trainer as trainer_module
+from sgloc_colmap.errors import InputError
+from sgloc_colmap.io import rigid_from_matrix, write_image
+from sgloc_colmap.mapping import FORMAT_VERSION, SplatMap, add_arguments, main, make_conf, run_from_args
+from sgloc_colmap.mapping.dataset import load_views, select_images
+from sgloc_colmap.mapping.losses import photometric_loss
+from sgloc_colmap.mapping.trainer import Trainer
+from sgloc_colmap.render import rasterize
+from sgloc_colmap.segmentation import make_segmenter
+
+WIDTH, HEIGHT, FOCAL = 64, 48, 60.0
+NUM_VIEWS = 10
+
+
+def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target`` (y down)."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, -1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    rot = np.stack([x, y, z])
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rot, -rot @ centre
+    return out
+
+
+def build_scene(rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """Two coloured objects (ids 1, 2) in front of a textured wall (id 3), as ground-truth Gaussians."""
+    parts = []
+    for instance, centre, colour, n in ((1, (-0.6, 0.0, 0.0), (0.9, 0.15, 0.1), 150),
+                                        (2, (0.6, 0.1, 0.0), (0.1, 0.3, 0.9), 150)):
+        xyz = rng.normal(size=(n, 3)) * 0.18 + centre
+        parts.append((xyz, np.clip(colour + rng.normal(size=(n, 3)) * 0.05, 0, 1), instance))
+    gx, gy = np.meshgrid(np.linspace(-2.2, 2.2, 22), np.linspace(-1.6, 1.6, 16))
+    wall = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, 1.2)], axis=1)
+    checker = ((np.floor(gx.ravel() * 1.5) + np.floor(gy.ravel() * 1.5)) % 2)[:, None]
+    parts.append((wall, 0.25 + 0.5 * checker * np.array([[1.0, 0.9, 0.6]]), 3))
+    xyz = np.concatenate([p[0] for p in parts])
+    rgb = np.concatenate([p[1] for p in parts])
+    ids = np.concatenate([np.full(len(p[0]), p[2]) for p in parts])
+    scales = np.where(ids[:, None] == 3, 0.13, 0.09) * np.ones((1, 3))
+    return {"means": torch.tensor(xyz, dtype=torch.float32), "rgb": torch.tensor(rgb, dtype=torch.float32),
+            "scales": torch.tensor(scales, dtype=torch.float32), "ids": torch.tensor(ids)}
+
+
+def render_gt(scene: dict[str, torch.Tensor], cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(HxWx3 image, HxW instance ids) of the ground-truth scene."""
+    n = len(scene["means"])
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1
+    feats = torch.cat([scene["rgb"], torch.nn.functional.one_hot(scene["ids"], 4).float()], dim=1)
+    K = torch.tensor([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1]], dtype=torch.float32)
+    colors, alphas, _ = rasterize(scene["means"], quats, scene["scales"], torch.full((n,), 0.9), feats,
+                                  torch.tensor(cam_from_world, dtype=torch.float32)[None], K[None], WIDTH, HEIGHT,
+                                  backgrounds=torch.tensor([[0.05, 0.05, 0.05, 0, 0, 0, 0]]))
+    image = colors[0, ..., :3].clamp(0, 1).numpy()
+    ids = colors[0, ..., 3:].argmax(-1).numpy()
+    return image, np.where(alphas[0, ..., 0].numpy() > 0.5, ids, 0).astype(np.int32)
+
+
+def write_project(root: Path, seed: int = 0) -> dict:
+    """A posed COLMAP project (PINHOLE cameras, points with tracks) of the scene, and its GT instance maps."""
+    rng = np.random.default_rng(seed)
+    scene = build_scene(rng)
+    (root / "images").mkdir(parents=True)
+    reconstruction = pycolmap.Reconstruction()
+    points = scene["means"].numpy().astype(np.float64)
+    sample = rng.choice(len(points), 260, replace=False)
+    xyz = points[sample] + rng.normal(size=(len(sample), 3)) * 0.02
+    tracks: dict[int, list] = {}
+    gt = {}
+    for i in range(NUM_VIEWS):
+        angle = -0.35 + 0.7 * i / (NUM_VIEWS - 1)
+        centre = np.array([3.2 * math.sin(angle), 0.3 * math.sin(3 * angle), -3.2 * math.cos(angle)])
+        pose = _look_at(centre, np.array([0.0, 0.0, 0.3]))
+        image, ids = render_gt(scene, pose)
+        name = f"view_{i:02d}.png"
+        write_image(root / "images" / name, image)
+        gt[name] = ids
+        camera = pycolmap.Camera(model="PINHOLE", width=WIDTH, height=HEIGHT,
+                                 params=[FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2], camera_id=i + 1)
+        reconstruction.add_camera_with_trivial_rig(camera)
+        cam = xyz @ pose[:3, :3].T + pose[:3, 3]
+        uv = cam[:, :2] / cam[:, 2:] * FOCAL + [WIDTH / 2, HEIGHT / 2]
+        inside = np.flatnonzero((uv[:, 0] >= 0) & (uv[:, 0] < WIDTH) & (uv[:, 1] >= 0) & (uv[:, 1] < HEIGHT))
+        im = pycolmap.Image(name=name, keypoints=uv[inside], camera_id=i + 1, image_id=i + 1)
+        reconstruction.add_image_with_trivial_frame(im, rigid_from_matrix(pose))
+        for k, point in enumerate(inside.tolist()):
+            tracks.setdefault(point, []).append(pycolmap.TrackElement(i + 1, k))
+    colours = scene["rgb"].numpy()[sample]
+    for point, elements in tracks.items():
+        reconstruction.add_point3D(xyz[point], pycolmap.Track(elements), (colours[point] * 255).astype(np.uint8))
+    (root / "sparse").mkdir()
+    reconstruction.write_text(root / "sparse")
+    return {"colmap": root / "sparse", "images": root / "images", "gt": gt}
+
+
+def gt_mask_builder(gt: dict[str, np.ndarray]):
+    """Stand-in for the segmentation pipeline: the ground-truth instance maps (ids 1..3)."""
+    def build(views, reconstruction, segmenter, render_depth, min_tracked, association):
+        assert callable(render_depth) and callable(segmenter)
+        return {v.name: gt[v.name] for v in views}
+    return build
+
+
+# Small schedule: densification from iteration 5 to 40 every 5, identity training from iteration 24.
+FAST = dict(iterations=60, max_side=None, sh_degree=1, sh_increase_every=0.5, densify_from=0.08, densify_until=0.67,
+            densify_every=5, opacity_reset_every=1.0, identity_from=0.4, reg3d_every=2, reg3d_sample=64,
+            checkpoint_every=20, max_gaussians=3000, min_instance_gaussians=5, position_lr_init=1.6e-3,
+            position_lr_final=1.6e-5, densify_grad_threshold=2e-3)
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory) -> dict:
+    return write_project(tmp_path_factory.mktemp("mapping_project"))
+
+
+@pytest.fixture
+def gt_masks(project, monkeypatch):
+    monkeypatch.setattr(trainer_module, "build_instance_masks", gt_mask_builder(project["gt"]))
+
+
+@pytest.fixture(scope="module")
+def built_map(project, tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("map") / "map"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trainer_module, "build_instance_masks", gt_mask_builder(project["gt"]))
+        info = main(project["colmap"], project["images"], out, preset="cpu", seed=3, **FAST)
+    return out, info
+
+
+@pytest.mark.slow
+def test_training_improves_photometry_and_separates_instances(project, gt_masks, tmp_path):
+    rec = pycolmap.Reconstruction(project["colmap"])
+    conf = make_conf("cpu", **FAST)
+    views = load_views(rec, project["images"], select_images(rec), None, conf.holdout_every)
+    trainer = Trainer(conf, views, rec, tmp_path, {}, segmenter=make_segmenter())
+    def photometric() -> float:  # the training loss without its identity terms, over all training views
+        return float(np.mean([float(photometric_loss(trainer.render_view(v)["rgb"], v.rgb()))
+                              for v in trainer.train_views]))
+
+    loss_before, psnr_before = photometric(), trainer.evaluate(trainer.train_views)["psnr"]
+    trainer.train()
+    assert photometric() < 0.7 * loss_before
+    assert trainer.evaluate(trainer.train_views)["psnr"] > psnr_before + 3.0
+    # Identity: each object's Gaussians get one instance, different for the two objects and the wall.
+    ids, _, lut, table = trainer.instances()
+    means = trainer.model.params["means"].detach()
+    left = ids[(means - torch.tensor([-0.6, 0.0, 0.0])).norm(dim=1) < 0.3]
+    right = ids[(means - torch.tensor([0.6, 0.1, 0.0])).norm(dim=1) < 0.3]
+    assert len(left) > 20 and len(right) > 20
+    for ids_near, expected in ((left, 1), (right, 2)):
+        labelled = ids_near[ids_near > 0]  # 0: not confident enough, or cleaned away
+        assert len(labelled) > 0.5 * len(ids_near) and (labelled == expected).float().mean() > 0.9
+    assert {row["id"] for row in table} >= {1, 2}
+
+
+def test_map_directory_and_splatmap(built_map, project):
+    out, info = built_map
+    for entry in ("splats.ply", "instances.json", "map.json", "identity_classifier.npz", "reference/images.txt",
+                  "checkpoints/last.pt", "masks/ids/view_01.png", "masks/preview/view_01.png"):
+        assert (out / entry).exists(), entry
+    saved = json.loads((out / "map.json").read_text())
+    assert saved["format_version"] == FORMAT_VERSION
+    assert saved["images"]["heldout"] == ["view_00.png", "view_08.png"]
+    assert saved["evaluation"]["num_heldout"] == 2 and saved["evaluation"]["heldout_psnr"] > 13
+    assert saved["configuration"]["iterations"] == 60 and saved["training"]["iterations"] == 60
+
+    splat_map = SplatMap.load(out)
+    assert len(splat_map) == info["training"]["num_gaussians"]
+    reference = splat_map.reference
+    image = next(im for im in reference.images.values() if im.name == "view_08.png")
+    camera = reference.cameras[image.camera_id]
+    result = splat_map.render(image.cam_from_world(), camera)
+    assert result["rgb"].shape == (HEIGHT, WIDTH, 3) and result["depth"].shape == (HEIGHT, WIDTH)
+    assert result["alpha"].shape == (HEIGHT, WIDTH) and result["identity"].shape == (HEIGHT, WIDTH, 16)
+    assert result["instance"].shape == (HEIGHT, WIDTH) and result["instance"].dtype == torch.int64
+    assert 0 <= float(result["rgb"].min()) and float(result["rgb"].max()) <= 1
+    # Held-out view: the rendered instances agree with the ground truth.
+    gt = project["gt"]["view_08.png"]
+    pred = result["instance"].numpy()
+    ious = [np.logical_and(pred == k, gt == k).sum() / max(np.logical_or(pred == k, gt == k).sum(), 1) for k in (1, 2)]
+    assert min(ious) > 0.5
+    # Depth of the objects (about 3 m away) and the 4x4 pose form give the same render.
+    matrix = np.eye(4)
+    matrix[:3] = image.cam_from_world().matrix()
+    again = splat_map.render(matrix, camera, identity=False)
+    assert torch.allclose(again["rgb"], result["rgb"], atol=1e-5) and "identity" not in again
+    assert 2.0 < float(result["depth"][result["alpha"] > 0.9].median()) < 5.0
+
+
+def test_splatmap_rejects_other_format_versions(built_map, tmp_path):
+    out, _ = built_map
+    copy = tmp_path / "old_map"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("checkpoints", "masks"))
+    info = json.loads((copy / "map.json").read_text())
+    info["format_version"] = FORMAT_VERSION + 1
+    (copy / "map.json").write_text(json.dumps(info))
+    with pytest.raises(InputError, match="format version"):
+        SplatMap.load(copy)
+    with pytest.raises(InputError, match="not a map directory"):
+        SplatMap.load(tmp_path)
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=8, height=8, params=[8, 4, 4, 0.1])
+    with pytest.raises(InputError, match="pinhole"):
+        SplatMap.load(out).render(np.eye(4), camera)
+
+
+def test_resume_after_interruption_matches_uninterrupted_run(built_map, project, gt_masks, tmp_path, monkeypatch):
+    reference, _ = built_map
+    out = tmp_path / "map"
+    step = Trainer.step
+
+    def ctrl_c(self, it):
+        if it == 37:  # after identities started (24) and a checkpoint (20), inside the densification window
+            os.kill(os.getpid(), signal.SIGINT)  # deferred: iteration 37 completes and is checkpointed
+        return step(self, it)
+
+    monkeypatch.setattr(Trainer, "step", ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        main(project["colmap"], project["images"], out, preset="cpu", seed=3, **FAST)
+    assert torch.load(out / "checkpoints/last.pt", weights_only=True)["iteration"] == 38
+    assert not (out / "map.json").exists()
+
+    def crash(self, it):
+        if it == 45:  # an interrupt inside an iteration: nothing saved, the checkpoint of iteration 40 stays
+            raise KeyboardInterrupt
+        return step(self, it)
+
+    monkeypatch.setattr(Trainer, "step", crash)
+    with pytest.raises(KeyboardInterrupt):
+        main(project["colmap"], project["images"], out, preset="cpu", seed=3, resume=True, **FAST)
+    assert torch.load(out / "checkpoints/last.pt", weights_only=True)["iteration"] == 40
+    monkeypatch.setattr(Trainer, "step", step)
+    with pytest.raises(InputError, match="already holds a map"):
+        main(project["colmap"], project["images"], out, preset="cpu", seed=3, **FAST)
+    with pytest.raises(InputError, match="different settings"):
+        main(project["colmap"], project["images"], out, preset="cpu", seed=4, resume=True, **FAST)
+    main(project["colmap"], project["images"], out, preset="cpu", seed=3, resume=True, **FAST)
+    assert (out / "splats.ply").read_bytes() == (reference / "splats.ply").read_bytes()
+    assert (out / "instances.json").read_text() == (reference / "instances.json").read_text()
+
+
+def test_instance_masks_from_tracks_and_from_rendered_depth(project, tmp_path):
+    """The default segmenter + track association gives ids that agree across views; views without tracks get
+    the same ids through rendered-depth pseudo observations."""
+    from sgloc_colmap.mapping.masks import build_instance_masks, load_masks, save_masks
+    from sgloc_colmap.segmentation import matched_miou_views
+
+    rec = pycolmap.Reconstruction(project["colmap"])
+    views = load_views(rec, project["images"], select_images(rec), None, 8)
+    scene = build_scene(np.random.default_rng(0))
+
+    def true_depth(view):
+        n = len(scene["means"])
+        quats = torch.zeros(n, 4)
+        quats[:, 0] = 1
+        depth, _, _ = rasterize(scene["means"], quats, scene["scales"], torch.full((n,), 0.9), scene["rgb"],
+                                view.viewmat()[None], view.K()[None], view.width, view.height, render_mode="ED")
+        return depth[0, ..., 0].numpy()
+
+    gts = [project["gt"][v.name] for v in views]
+    tracked = build_instance_masks(views, rec, make_segmenter(), true_depth, min_tracked=20)
+    assert set(tracked) == {v.name for v in views}
+    assert matched_miou_views([tracked[v.name] for v in views], gts) > 0.5
+    # Two views lose their tracks: they are tied to the others through their rendered depth.
+    for image_id in (3, 6):
+        image = rec.images[image_id]
+        for idx in [k for k, p in enumerate(image.points2D) if p.has_point3D()]:
+            rec.delete_observation(image_id, idx)
+    pseudo = build_instance_masks(views, rec, make_segmenter(), true_depth, min_tracked=20)
+    assert matched_miou_views([pseudo[v.name] for v in views], gts) > 0.5
+    assert matched_miou_views([pseudo["view_02.png"], pseudo["view_05.png"]], [gts[2], gts[5]]) > 0.5
+    save_masks(tmp_path, tracked, views)
+    loaded = load_masks(tmp_path, [v.name for v in views])
+    assert all(np.array_equal(loaded[name], tracked[name]) for name in tracked)
+    assert (tmp_path / "preview" / "view_00.png").is_file() and load_masks(tmp_path, ["nope.png"]) is None
+
+
+# --- bad input: an InputError before any training ------------------------------------------------------
+
+@pytest.fixture
+def no_training(monkeypatch):
+    def fail(self):
+        raise AssertionError("training started on bad input")
+    monkeypatch.setattr(Trainer, "train", fail)
+
+
+def _copy_project(project: dict, root: Path) -> dict:
+    shutil.copytree(project["images"], root / "images")
+    shutil.copytree(project["colmap"], root / "sparse")
+    return {"colmap": root / "sparse", "images": root / "images"}
+
+
+def _edit_model(path: Path, edit) -> None:
+    rec = pycolmap.Reconstruction(path)
+    edit(rec)
+    rec.write_text(path)
+
+
+def test_bad_input_is_rejected_before_training(project, tmp_path, no_training):
+    p = _copy_project(project, tmp_path)
+    out = tmp_path / "out"
+    run = lambda **kw: main(p["colmap"], p["images"], out, **{"preset": "cpu", **kw})  # noqa: E731
+
+    with pytest.raises(InputError, match="not a COLMAP model"):
+        main(tmp_path, p["images"], out)
+    with pytest.raises(InputError, match="either --every or --image-list"):
+        run(every=2, image_list=tmp_path / "list.txt")
+    (tmp_path / "list.txt").write_text("view_01.png\nnot_there.png\n")
+    with pytest.raises(InputError, match="not registered"):
+        run(image_list=tmp_path / "list.txt")
+    with pytest.raises(InputError, match="unknown mapping preset"):
+        run(preset="tpu")
+    (p["images"] / "view_03.png").rename(tmp_path / "moved.png")
+    with pytest.raises(InputError, match="missing: view_03.png"):
+        run()
+    (p["images"] / "view_03.png").write_bytes(b"not a png")
+    with pytest.raises(InputError, match="cannot decode"):
+        run()
+    (tmp_path / "moved.png").rename(p["images"] / "view_03.png")
+    (out / "checkpoints").mkdir(parents=True)
+    with pytest.raises(InputError, match="already holds a map"):
+        run()
+    with pytest.raises(InputError, match="not both"):
+        run(resume=True, overwrite=True)
+    with pytest.raises(InputError, match="nothing to resume"):
+        run(resume=True)
+    assert (out / "checkpoints").is_dir()  # nothing was deleted on bad input
+
+    def fisheye(rec):
+        rec.cameras[2] = pycolmap.Camera(model="OPENCV_FISHEYE", width=WIDTH, height=HEIGHT,
+                                         params=[FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2, 0, 0, 0, 0], camera_id=2)
+    _edit_model(p["colmap"], fisheye)
+    with pytest.raises(InputError, match="unsupported model OPENCV_FISHEYE"):
+        run(overwrite=True)
+    _edit_model(p["colmap"], lambda rec: [rec.delete_point3D(i) for i in list(rec.points3D)])
+    with pytest.raises(InputError, match="no 3D points"):
+        run(overwrite=True)
+
+
+def test_cli_arguments_reach_main(project, monkeypatch):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    seen = {}
+    monkeypatch.setattr("sgloc_colmap.mapping.pipeline.main", lambda *a: seen.setdefault("args", a))
+    args = parser.parse_args(["--colmap", "m", "--images", "i", "--out", "o", "--preset", "cpu", "--max-side", "320",
+                              "--iterations", "7", "--every", "2", "--seed", "5", "--resume"])
+    run_from_args(args)
+    assert seen["args"] == (Path("m"), Path("i"), Path("o"), "cpu", 320, 7, 2, None, 5, True, False)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--colmap", "m", "--images", "i", "--out", "o", "--every", "2", "--image-list", "l"])
+
+
+def test_views_are_undistorted_and_scaled(project, tmp_path):
+    p = _copy_project(project, tmp_path)
+
+    def distort(rec):
+        rec.cameras[1] = pycolmap.Camera(model="SIMPLE_RADIAL", width=WIDTH, height=HEIGHT,
+                                         params=[FOCAL, WIDTH / 2, HEIGHT / 2, 0.05], camera_id=1)
+    _edit_model(p["colmap"], distort)
+    rec = pycolmap.Reconstruction(p["colmap"])
+    views = load_views(rec, p["images"], select_images(rec, every=3), 32, 8)
+    assert [v.name for v in views] == ["view_00.png", "view_03.png", "view_06.png", "view_09.png"]
+    assert [v.heldout for v in views] == [True, False, False, False]
+    for view in views:
+        assert view.camera.model.name == "PINHOLE" and max(view.width, view.height) == 32
+        assert view.image.shape == (view.height, view.width, 3) and view.image.dtype == torch.uint8
+    assert views[1].camera.focal_length_x == pytest.approx(FOCAL / 2, rel=1e-3)
+    assert cv2.imread(str(p["images"] / "view_00.png")).shape[:2] == (HEIGHT, WIDTH)

@@ -1,0 +1,229 @@
+"""Submaps: pose sampling at a fixed interval, cube membership, per-submap instances, storage, CLI, bad input.
+
+``make_map`` writes a small map directory without training: a corridor of coloured boxes (labelled Gaussians)
+in front of a grey wall, seen by cameras on a line, with images splatted from the same points (also used by
+tests/test_retrieval.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from sgloc_colmap.errors import InputError
+from sgloc_colmap.io import rigid_from_matrix, write_image
+from sgloc_colmap.mapping.gaussians import rgb_to_sh
+from sgloc_colmap.mapping.splat_map import write_map
+from sgloc_colmap.submaps import (
+    SubmapConf, add_arguments, assign_to_cubes, build_submaps, camera_extent, cube_membership, load_submaps,
+    make_submap_conf, run_from_args, sample_positions,
+)
+from sgloc_colmap.submaps.storage import SUBMAPS_DIR, SUBMAPS_JSON
+
+WIDTH, HEIGHT, FOCAL = 96, 72, 80.0
+BOX_COLOURS = [(0.9, 0.1, 0.1), (0.1, 0.7, 0.2), (0.15, 0.2, 0.9), (0.95, 0.85, 0.1), (0.8, 0.2, 0.8),
+               (0.1, 0.8, 0.85), (0.95, 0.55, 0.1), (0.5, 0.3, 0.1), (0.2, 0.2, 0.2), (0.55, 0.9, 0.55)]
+
+
+def corridor(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (xyz [N, 3], rgb [N, 3], instance ids [N]) of boxes along x at y = 1.1, a grey wall at y = 1.4."""
+    xyz, rgb, ids = [], [], []
+    for k, colour in enumerate(BOX_COLOURS):
+        x0, size = -4.5 + k, 0.35 + 0.25 * (k % 3)
+        z0 = -0.6 if k % 2 else 0.0
+        face = rng.uniform([x0, 1.0, z0], [x0 + size, 1.2, z0 + size], size=(900, 3))
+        xyz.append(face)
+        rgb.append(np.clip(np.array(colour) + rng.normal(0, 0.02, (len(face), 3)), 0, 1))
+        ids.append(np.full(len(face), k + 1))
+    gx, gz = np.meshgrid(np.arange(-6, 6, 0.03), np.arange(-1.5, 1.5, 0.03))
+    wall = np.stack([gx.ravel(), np.full(gx.size, 1.4), gz.ravel()], 1)
+    xyz.append(wall)
+    rgb.append(np.full((len(wall), 3), 0.55))
+    ids.append(np.full(len(wall), len(BOX_COLOURS) + 1))
+    return np.concatenate(xyz), np.concatenate(rgb), np.concatenate(ids)
+
+
+def camera_pose(x: float, yaw: float = 0.0) -> np.ndarray:
+    """cam_from_world of a camera at (x, 0, 0) looking along +y (turned by ``yaw`` about the vertical z)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    forward, right = np.array([s, c, 0.0]), np.array([c, -s, 0.0])
+    rot = np.stack([right, [0.0, 0.0, -1.0], forward])  # x right, y down (world -z), z forward
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot, -rot @ np.array([x, 0.0, 0.0])
+    return pose
+
+
+def splat_image(xyz: np.ndarray, rgb: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """HxWx3 image of points as 3x3-pixel squares with a z-buffer (background mid-grey)."""
+    cam = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    front = cam[:, 2] > 0.1
+    cam, colours = cam[front], rgb[front]
+    u = np.floor(FOCAL * cam[:, 0] / cam[:, 2] + WIDTH / 2).astype(int)
+    v = np.floor(FOCAL * cam[:, 1] / cam[:, 2] + HEIGHT / 2).astype(int)
+    offsets = np.array([(du, dv) for du in (-1, 0, 1) for dv in (-1, 0, 1)])
+    uu, vv = (u[:, None] + offsets[:, 0]).ravel(), (v[:, None] + offsets[:, 1]).ravel()
+    depth, point = np.repeat(cam[:, 2], len(offsets)), np.repeat(np.arange(len(cam)), len(offsets))
+    ok = (uu >= 0) & (uu < WIDTH) & (vv >= 0) & (vv < HEIGHT)
+    pixel, depth, point = (vv * WIDTH + uu)[ok], depth[ok], point[ok]
+    order = np.lexsort((depth, pixel))  # per pixel, nearest first
+    first = np.unique(pixel[order], return_index=True)[1]
+    image = np.full((HEIGHT * WIDTH, 3), 0.4, np.float32)
+    image[pixel[order][first]] = colours[point[order][first]]
+    return image.reshape(HEIGHT, WIDTH, 3)
+
+
+def make_map(root: Path, xs: np.ndarray, with_instances: bool = True, yaws: np.ndarray | None = None) -> Path:
+    """Write a map directory ``root/map`` with views at positions ``xs`` (images in ``root/images``)."""
+    rng = np.random.default_rng(0)
+    xyz, rgb, ids = corridor(rng)
+    if not with_instances:
+        ids = np.zeros_like(ids)
+    image_dir, map_dir = root / "images", root / "map"
+    image_dir.mkdir(parents=True, exist_ok=True)
+    reference = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="PINHOLE", width=WIDTH, height=HEIGHT,
+                             params=[FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2], camera_id=1)
+    reference.add_camera_with_trivial_rig(camera)
+    yaws = np.zeros(len(xs)) if yaws is None else yaws
+    names = []
+    for k, (x, yaw) in enumerate(zip(xs, yaws)):
+        name = f"frame-{k:03d}.png"
+        pose = camera_pose(x, yaw)
+        write_image(image_dir / name, splat_image(xyz, rgb, pose))
+        image = pycolmap.Image(name=name, keypoints=np.zeros((0, 2)), camera_id=1, image_id=k + 1)
+        reference.add_image_with_trivial_frame(image, rigid_from_matrix(pose))
+        names.append(name)
+    n = len(xyz)
+    params = {"means": torch.tensor(xyz, dtype=torch.float32), "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+              "scales": torch.full((n, 3), float(np.log(0.02))), "opacities": torch.full((n,), 2.0),
+              "sh0": rgb_to_sh(torch.tensor(rgb, dtype=torch.float32))[:, None], "shN": torch.zeros(n, 3, 3),
+              "identity": torch.zeros(n, 0)}
+    table = [{"id": int(i), "num_gaussians": int((ids == i).sum())} for i in np.unique(ids[ids > 0])]
+    info = {"source": {"images": str(image_dir), "colmap": None}, "configuration": {"segmenter": "felzenszwalb"},
+            "images": {"train": names, "heldout": [], "width": WIDTH, "height": HEIGHT}}
+    write_map(map_dir, params, torch.tensor(ids), torch.ones(n), None, torch.zeros(1, dtype=torch.int64), table,
+              reference, info)
+    return map_dir
+
+
+@pytest.fixture(scope="module")
+def corridor_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_map(tmp_path_factory.mktemp("corridor"), np.linspace(-4.0, 4.0, 17))
+
+
+def test_sampling_spacing_and_coverage() -> None:
+    rng = np.random.default_rng(1)
+    centres = np.cumsum(rng.normal(0, 0.1, (300, 3)), axis=0)
+    interval = 0.5
+    kept = sample_positions(centres, interval)
+    assert kept[0] == 0 and np.all(np.diff(kept) > 0)
+    gaps = np.linalg.norm(centres[kept][:, None] - centres[kept][None], axis=-1)
+    assert gaps[~np.eye(len(kept), dtype=bool)].min() >= interval  # pairwise at least one interval apart
+    nearest = np.linalg.norm(centres[:, None] - centres[kept][None], axis=-1).min(axis=1)
+    assert nearest.max() < interval  # every pose within one interval of a sample
+    # Cubes of side >= 2 intervals therefore hold every pose.
+    assert np.all(assign_to_cubes(centres, centres[kept], 2 * interval) >= 0)
+    assert camera_extent(centres) == pytest.approx(np.linalg.norm(centres.max(0) - centres.min(0)))
+
+
+def test_cube_membership_and_ties() -> None:
+    centres = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    points = np.array([[0.5, 0, 0], [0.45, 0.49, -0.5], [0.2, 0, 0], [0.9, 0, 0], [0.0, 0.51, 0], [3.0, 0, 0]])
+    inside = cube_membership(points, centres, side=1.0)
+    np.testing.assert_array_equal(inside, [[1, 1], [1, 0], [1, 0], [0, 1], [0, 0], [0, 0]])
+    # On faces a point is inside; with two cubes the nearest centre wins (exact tie: the first).
+    np.testing.assert_array_equal(assign_to_cubes(points, centres, 1.0), [0, 0, 0, 1, -1, -1])
+    np.testing.assert_array_equal(assign_to_cubes(np.array([[0.55, 0, 0]]), centres, 1.2), [1])
+
+
+def test_build_submaps_instances(corridor_map: Path) -> None:
+    submaps = build_submaps(corridor_map, {"interval": 1.0, "side": 2.0, "context": 3.0, "max_points": 32})
+    centres = np.array([s.center for s in submaps])
+    np.testing.assert_allclose(centres[:, 0], np.arange(-4.0, 4.5, 1.0), atol=1e-9)  # every other view (0.5 m)
+    assert all(s.side == 2.0 and s.context == 3.0 for s in submaps)
+    xyz, rgb, ids = corridor(np.random.default_rng(0))
+    xyz = xyz.astype(np.float32).astype(np.float64)  # as the map stores them (wall points lie on cube faces)
+    for submap in submaps:
+        in_context = cube_membership(xyz, submap.center[None], 3.0)[:, 0]
+        expected = {int(i) for i in np.unique(ids[in_context])}
+        kept = {inst.instance_id for inst in submap.instances}
+        assert kept <= expected and len(expected - kept) <= 2  # only slivers below min_instance_gaussians go
+        assert not submap.contains(xyz).any()  # the region cube (side 2) reaches no box (at y >= 1)
+        for inst in submap.instances:
+            assert 0 < len(inst.points) <= 32 and inst.points.shape == inst.colors.shape == (len(inst.points), 3)
+            assert cube_membership(inst.points, submap.center[None], 3.0).all()
+            inside = in_context & (ids == inst.instance_id)
+            assert inst.num_gaussians == inside.sum()
+            np.testing.assert_allclose(inst.mean_color, rgb[inside].mean(0), atol=1e-4)  # float32 SH round trip
+            world = xyz[inside].mean(0)
+            camera_frame = submap.cam_from_world[:3, :3] @ world + submap.cam_from_world[:3, 3]
+            np.testing.assert_allclose(inst.centroid, camera_frame, atol=1e-4)
+    # Submap 0 (x = -4) sees the first boxes in front of it: the centroid is ahead (z > 0), to the left/right by x.
+    red = next(inst for inst in submaps[0].instances if inst.instance_id == 1)
+    assert red.centroid[2] == pytest.approx(1.1, abs=0.05) and red.centroid[0] < 0
+
+
+def test_storage_round_trip(corridor_map: Path) -> None:
+    built = build_submaps(corridor_map, SubmapConf(interval=2.0, side=4.0))
+    loaded = load_submaps(corridor_map)
+    assert [s.id for s in loaded] == list(range(len(built))) and len(loaded) == 5
+    for a, b in zip(built, loaded):
+        assert a.image_name == b.image_name and a.side == b.side
+        np.testing.assert_allclose(a.cam_from_world, b.cam_from_world, atol=1e-9)
+        assert [i.instance_id for i in a.instances] == [i.instance_id for i in b.instances]
+        for ia, ib in zip(a.instances, b.instances):
+            np.testing.assert_array_equal(ia.points, ib.points)
+            np.testing.assert_array_equal(ia.colors, ib.colors)
+            assert ia.num_gaussians == ib.num_gaussians
+            np.testing.assert_allclose(ia.centroid, ib.centroid)
+    info = json.loads((corridor_map / SUBMAPS_DIR / SUBMAPS_JSON).read_text())
+    assert info["interval"] == 2.0 and info["side"] == 4.0 and info["configuration"]["max_points"] == 128
+
+
+def test_default_sizes_from_extent(corridor_map: Path) -> None:
+    submaps = build_submaps(corridor_map)
+    info = json.loads((corridor_map / SUBMAPS_DIR / SUBMAPS_JSON).read_text())
+    assert info["camera_extent"] == pytest.approx(8.0)
+    assert info["interval"] == pytest.approx(1.0) and info["side"] == pytest.approx(3.0)
+    # The cameras see boxes 1.0-1.2 m away in front of a wall at 1.4 m.
+    assert 1.0 < info["median_view_depth"] < 1.4
+    assert info["context"] == pytest.approx(max(3.0, 2 * info["median_view_depth"]))
+    assert len(submaps) == 9 and submaps[0].context == info["context"]
+    wide = build_submaps(corridor_map, {"context_depths": 4.0})
+    assert wide[0].context == pytest.approx(4 * info["median_view_depth"])
+
+
+def test_cli(corridor_map: Path) -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    submaps = run_from_args(parser.parse_args([str(corridor_map), "--interval", "4", "--side", "8.5",
+                                               "--context", "9"]))
+    assert len(submaps) == 3 and submaps[1].side == 8.5 and submaps[1].context == 9.0
+
+
+def test_bad_input(tmp_path: Path, corridor_map: Path, caplog: pytest.LogCaptureFixture) -> None:
+    with pytest.raises(InputError, match="not a map directory"):
+        build_submaps(tmp_path)
+    with pytest.raises(InputError, match="no submaps"):
+        load_submaps(tmp_path)
+    with pytest.raises(InputError, match="unknown submap option"):
+        make_submap_conf({"spacing": 1.0})
+    with pytest.raises(InputError, match="interval must be > 0"):
+        make_submap_conf(interval=-1.0)
+    # A map without instances: empty submaps, said clearly.
+    bare = make_map(tmp_path / "bare", np.array([-1.0, 0.0, 1.0]), with_instances=False)
+    submaps = build_submaps(bare, {"interval": 0.9})
+    assert len(submaps) == 3 and all(not s.instances for s in submaps)
+    assert "no Gaussians with an instance" in caplog.text
+    # A truncated point file is detected.
+    points = corridor_map / SUBMAPS_DIR / "points.npz"
+    build_submaps(corridor_map, {"interval": 2.0})
+    np.savez(points, offsets=np.zeros(1, np.int64), xyz=np.zeros((0, 3)), rgb=np.zeros((0, 3)))
+    with pytest.raises(InputError, match="do not match"):
+        load_submaps(corridor_map)
