@@ -4,15 +4,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 from types import ModuleType
 
 from . import __version__, evaluate, logger
 from .errors import InputError
-
-NOT_YET = {
-    "localize": ("localize query images against a map", "the fine stage and localizer (issue 6)"),
-}
 
 
 def _add_module_command(subparsers: argparse._SubParsersAction, name: str, module: ModuleType, help_text: str) -> None:
@@ -38,26 +33,17 @@ def _convert_parser(subparsers: argparse._SubParsersAction) -> None:
         _add_module_command(kinds, name, module, help_text)
 
 
-def _not_yet(name: str, planned: str) -> Callable[[argparse.Namespace], None]:
-    def run(args: argparse.Namespace) -> None:
-        raise SystemExit(f"sgloc {name}: not implemented yet; it comes with {planned}.")
-    return run
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sgloc", description="Semantic localization against 3DGS maps of COLMAP projects.")
     parser.add_argument("--version", action="version", version=f"sgloc_colmap {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _convert_parser(subparsers)
-    for name, (help_text, planned) in NOT_YET.items():
-        sub = subparsers.add_parser(name, help=f"{help_text} [not implemented yet]",
-                                    description=f"{help_text}. Not implemented yet: it comes with {planned}.")
-        sub.set_defaults(run=_not_yet(name, planned))
-    from . import build_map, demo, submaps
+    from . import build_map, demo, localize_sfm, submaps
 
     for name, module, help_text in (
         ("map", build_map, "build a semantic 3DGS map (splats, submaps, retrieval model) from a COLMAP project"),
         ("submaps", submaps, "(re)build the submaps of a map directory"),
+        ("localize", localize_sfm, "localize query images against a map (hloc results file and logs)"),
         ("evaluate", evaluate, "median errors and recalls of a results file (hloc protocol)"),
         ("demo", demo, "run the pipeline on a generated scene"),
     ):
@@ -66,9 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args, unknown = build_parser().parse_known_args(argv)
-    if unknown and args.command not in NOT_YET:
-        build_parser().parse_args(argv)  # let argparse report the unknown arguments
+    args = build_parser().parse_args(argv)
     try:
         args.run(args)
     except InputError as e:

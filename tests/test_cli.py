@@ -22,13 +22,6 @@ def test_every_command_has_help(argv, capsys):
     assert "usage: sgloc" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("command", ["localize"])
-def test_unimplemented_commands_say_so(command):
-    with pytest.raises(SystemExit) as e:
-        main([command, "--colmap", "x"])
-    assert "not implemented yet" in str(e.value.code)
-
-
 def test_bad_input_is_one_line(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "sgloc_colmap.cli", "evaluate", "--gt", str(tmp_path), "--results", str(tmp_path / "r.txt")],

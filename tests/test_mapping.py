@@ -59,6 +59,15 @@ def test_ply_round_trip_and_inria_layout(tmp_path):
     assert torch.equal(back_ids, ids) and torch.allclose(back_conf, confidence)
 
 
+@pytest.mark.parametrize("degree, dim", [(0, 16), (1, 0)])
+def test_ply_round_trip_without_sh_rest_or_identity(tmp_path, degree, dim):
+    params = random_params(8, degree=degree, dim=dim)
+    write_ply(tmp_path / "s.ply", params, torch.zeros(8, dtype=torch.int64), torch.zeros(8))
+    back, _, _ = params_from_fields(read_ply(tmp_path / "s.ply"), tmp_path / "s.ply")
+    for name, value in params.items():
+        assert back[name].shape == value.shape and torch.allclose(back[name], value), name
+
+
 def test_ply_reader_errors(tmp_path):
     with pytest.raises(InputError, match="not found"):
         read_ply(tmp_path / "none.ply")

@@ -95,7 +95,8 @@ def params_from_fields(fields: dict[str, np.ndarray], path: str | Path) -> tuple
         missing = [name for name in names if name not in fields]
         if missing:
             raise InputError(f"not a 3DGS splat file: missing properties {', '.join(missing[:4])}", path)
-        return torch.from_numpy(np.stack([fields[name] for name in names], axis=1))
+        columns = [fields[name] for name in names]
+        return torch.from_numpy(np.stack(columns, axis=1) if columns else np.zeros((n, 0), np.float32))
 
     n = len(fields["x"]) if "x" in fields else 0
     num_rest = sum(name.startswith("f_rest_") for name in fields)

@@ -1,0 +1,146 @@
+"""Localizer configuration: one typed dataclass, named presets (hloc style ``confs``) and their resolution.
+
+Candidate filter (issue 6, item 1): each coarse candidate is rendered at ``filter_max_side`` and compared with the
+query by PSNR (dB, over all pixels, the query and the render in [0, 1]). SGLoc's threshold is in the units of its
+own renders, so the default here is relative: a candidate is kept when its PSNR is at least ``min_psnr`` *and*
+within ``psnr_margin`` dB of the best candidate's. The best candidate is always kept, so the filter never drops all
+of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..errors import InputError
+
+REFINE_MODES = ("pnp", "icomma", "none")
+
+
+@dataclass
+class IcommaConf:
+    """Gradient descent on an se(3) increment of the pose (iComMa), see :mod:`.icomma`."""
+
+    levels: tuple[float, ...] = (0.25, 0.5)  # coarse-to-fine, fractions of the working resolution
+    steps: tuple[int, ...] = (60, 30)  # at most this many Adam steps per level
+    lr_rotation: float = 1e-2  # radians per step (Adam's step size), decaying to a tenth over a level
+    lr_translation: float = 1e-2  # times the median rendered depth (scene units) per step, same decay
+    lambda_match: float = 0.5  # loss = lambda * L_match + (1 - lambda) * L_pixel
+    match_every: int = 15  # re-match query <-> render every this many steps (a "matching round")
+    match_robust_px: float = 4.0  # Cauchy scale of the keypoint residuals, pixels of the working resolution
+    match_converged_px: float = 1.0  # matching is switched off once the median residual is below this
+    track_max_px: float = 5.0  # a round tracks (Lucas-Kanade) instead of matching when the pose is this close
+    min_matches: int = 8  # fewer matches: the round uses L_pixel only
+    min_improvement: float = 1e-3  # early stop: the loss improved by less than this fraction ...
+    patience: int = 5  # ... for this many consecutive steps
+
+
+@dataclass
+class LocalizerConf:
+    """Everything the :class:`.Localizer` does; pixels are of the working resolution unless said otherwise."""
+
+    refine: str = "pnp"  # "pnp" | "icomma" | "none" (coarse pose of the best filtered candidate)
+    topk: int = 5  # coarse candidates (semantic retrieval, or the first k of a pairs file)
+    retrieval_method: str = "semantic"  # SemanticRetriever method ("semantic" | "global")
+    features: str | dict = "disk+lightglue"  # sgloc_colmap.features preset or conf
+    match_max_side: int | None = None  # the matcher sees images downscaled to this (its conf's resize_max; None:
+    # the working resolution); the tracking rounds and sub-pixel steps still run at the working resolution
+    max_side: int | None = None  # working resolution (longer side); None: the map's training resolution
+    # Candidate filter (see the module docstring)
+    filter: bool = True  # False: no rendering, candidates in retrieval order (the coarse-only ablation)
+    filter_max_side: int = 128
+    min_psnr: float = 10.0  # dB
+    psnr_margin: float = 3.0  # dB below the best candidate
+    # Refinement budget and selection
+    max_refine: int = 5  # refine at most this many kept candidates, best PSNR first (stops at an accepted one)
+    accept_inliers: int = 50  # stop refining other candidates once one has this many inliers in its matcher round ...
+    accept_psnr_gain: float = 0.0  # ... and its refined render beats its coarse render by at least this (dB)
+    min_inliers: int = 12  # a PnP pose with fewer inliers is a failure
+    # PnP refinement (see :mod:`.pnp`)
+    pnp_iterations: int = 4  # render -> match (or track) -> lift -> PnP rounds, each from the new pose
+    pnp_max_error: float = 3.0  # RANSAC threshold, pixels of the working resolution
+    max_match_rounds: int = 2  # matcher rounds allowed before one reaches min_inliers
+    pnp_track: bool = True  # rounds after the first track render corners by Lucas-Kanade instead of matching
+    track_points: int = 1000  # corners tracked per round
+    track_consistency_px: float = 0.5  # forward-backward tracking error allowed (pixels)
+    pnp_converged: float = 1e-4  # stop iterating when the pose moves less (radians + relative translation)
+    min_alpha: float = 0.95  # lift only keypoints where the render is opaque ...
+    max_depth_jump: float = 0.05  # ... and the depth varies by less than this fraction over the 3x3 pixels around
+    subpixel_px: float = 1.5  # refine matched query keypoints to sub-pixel by Lucas-Kanade from the render, moving
+    # them at most this far (pixels; 0: off), see pnp.subpixel
+    pnp_icomma_steps: int = 0  # finish pnp with this many icomma steps at the finest icomma level (0: none)
+    icomma: IcommaConf = field(default_factory=IcommaConf)
+    # Execution
+    device: str = "cpu"
+    backend: str | None = None  # renderer backend (None: sgloc_colmap.render's automatic choice)
+    num_threads: int | None = 1  # torch and numba threads while localizing (None: leave them as they are): on
+    # two busy cores, one thread renders and matches 3-20x faster than two competing for them
+
+    @property
+    def feature_conf(self) -> str | dict[str, Any]:
+        """``features`` with ``match_max_side`` as the extractor's ``resize_max``."""
+        if self.match_max_side is None:
+            return self.features
+        conf = {"preset": self.features} if isinstance(self.features, str) else dict(self.features)
+        conf["extractor"] = {**conf.get("extractor", {}), "resize_max": self.match_max_side}
+        return conf
+
+    def validate(self) -> None:
+        """Raise InputError for values that cannot work."""
+        if self.refine not in REFINE_MODES:
+            raise InputError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
+        if self.topk < 1 or self.max_refine < 1 or self.pnp_iterations < 1:
+            raise InputError("topk, max_refine and pnp_iterations must be >= 1")
+        if (self.max_side is not None and self.max_side < 16) or self.filter_max_side < 16:
+            raise InputError("max_side and filter_max_side must be >= 16 pixels")
+        if not 0.0 <= self.icomma.lambda_match <= 1.0:
+            raise InputError(f"icomma.lambda_match must be in [0, 1], got {self.icomma.lambda_match}")
+        if len(self.icomma.levels) != len(self.icomma.steps) or not self.icomma.levels:
+            raise InputError("icomma.levels and icomma.steps must have the same (non-zero) length")
+
+
+confs: dict[str, dict[str, Any]] = {
+    "pnp": {"refine": "pnp"},
+    "pnp+icomma": {"refine": "pnp", "pnp_icomma_steps": 20},
+    "icomma": {"refine": "icomma"},
+    "none": {"refine": "none"},
+    "coarse": {"refine": "none", "filter": False},  # retrieval's top-1 pose, no rendering at all
+}
+
+
+def make_conf(conf: LocalizerConf | str | dict[str, Any] | None = None, **overrides: Any) -> LocalizerConf:
+    """A LocalizerConf from None (defaults), a preset name, a dict of fields (``"preset"`` picks the base; an
+    ``"icomma"`` dict overrides IcommaConf fields) or a LocalizerConf, plus keyword overrides (None ignored).
+
+    Raises:
+        InputError: unknown preset or field, or values that cannot work.
+    """
+    if isinstance(conf, LocalizerConf):
+        base = dataclasses.asdict(conf)
+    elif isinstance(conf, str) or conf is None:
+        name = conf or "pnp"
+        if name not in confs:
+            raise InputError(f"unknown localizer preset {name!r}; valid: {sorted(confs)}")
+        base = dict(confs[name])
+    elif isinstance(conf, dict):
+        conf = dict(conf)
+        preset = conf.pop("preset", "pnp")
+        if preset not in confs:
+            raise InputError(f"unknown localizer preset {preset!r}; valid: {sorted(confs)}")
+        base = {**confs[preset], **conf}
+    else:
+        raise InputError(f"localizer conf must be None, a preset name, a dict or a LocalizerConf, not {type(conf)}")
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    icomma = dict(base.pop("icomma", None) or {})
+    for name, fields in (("localizer", LocalizerConf), ("icomma", IcommaConf)):
+        given = base if name == "localizer" else icomma
+        unknown = sorted(set(given) - {f.name for f in dataclasses.fields(fields)})
+        if unknown:
+            raise InputError(f"unknown {name} option(s): {', '.join(unknown)}")
+    for key in ("levels", "steps"):
+        if key in icomma:
+            icomma[key] = tuple(icomma[key])
+    out = LocalizerConf(**base, icomma=IcommaConf(**icomma))
+    out.validate()
+    return out

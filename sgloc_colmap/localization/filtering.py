@@ -1,0 +1,31 @@
+"""Candidate filtering: render each coarse pose at low resolution and keep those that look like the query.
+
+The rule (see :mod:`.config`): keep a candidate when its PSNR is at least ``min_psnr`` and within ``psnr_margin``
+dB of the best one; the best candidate is always kept, so the filter never leaves the fine stage without a pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..mapping import SplatMap
+from .frame import Frame
+from .rendering import psnr, render_numpy
+
+
+def candidate_psnrs(splat_map: SplatMap, poses: list[np.ndarray], frame: Frame,
+                    backend: str | None = None) -> np.ndarray:
+    """[C] PSNR (dB) between ``frame`` and the map rendered into its camera at each pose [4, 4]."""
+    return np.array([psnr(render_numpy(splat_map, pose, frame.camera, backend)["rgb"], frame.image)
+                     for pose in poses], dtype=np.float64)
+
+
+def keep_mask(psnrs: np.ndarray, min_psnr: float, margin: float) -> np.ndarray:
+    """[C] bool: PSNR >= ``min_psnr`` and >= best - ``margin``; the best candidate is always kept (C >= 1)."""
+    psnrs = np.asarray(psnrs, dtype=np.float64)
+    if len(psnrs) == 0:
+        return np.zeros(0, dtype=bool)
+    best = int(np.argmax(psnrs))
+    keep = (psnrs >= min_psnr) & (psnrs >= psnrs[best] - margin)
+    keep[best] = True
+    return keep

@@ -1,0 +1,89 @@
+"""The query as the fine stage sees it: pinhole pixels at a working resolution, smaller copies, cached features.
+
+Pixel convention (COLMAP): the centre of the top-left pixel is (0.5, 0.5); every copy has the pinhole camera of
+its own pixels (``resize_image`` rescales the intrinsics per axis, which is exact in this convention).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pycolmap
+import torch
+
+from ..errors import InputError
+from ..features import Features, extract
+from ..io import intrinsics_matrix, is_pinhole, pinhole_camera, resize_image, scaled_size, undistort_image
+
+
+def as_pinhole(image: np.ndarray, camera: pycolmap.Camera) -> tuple[np.ndarray, pycolmap.Camera]:
+    """Check ``image`` against ``camera`` and undistort it to a PINHOLE camera (any COLMAP model).
+
+    Raises:
+        InputError: the image is not HxWx3 of the camera's size, or the camera model cannot be undistorted.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise InputError(f"query image must be HxWx3, got shape {image.shape}")
+    if image.shape[:2] != (camera.height, camera.width):
+        raise InputError(f"query image is {image.shape[1]}x{image.shape[0]} but its intrinsics say "
+                         f"{camera.width}x{camera.height}")
+    if is_pinhole(camera):
+        return np.ascontiguousarray(image, dtype=np.float32), pinhole_camera(camera)
+    try:
+        image, camera = undistort_image(np.ascontiguousarray(image, dtype=np.float32), camera)
+    except (ValueError, RuntimeError) as e:
+        raise InputError(f"cannot undistort a {camera.model.name} camera for rendering: {e}")
+    return image, camera
+
+
+class Frame:
+    """A pinhole query image at one resolution, with lazily computed features and smaller copies.
+
+    Attributes:
+        image: HxWx3 float32 in [0, 1]; camera: PINHOLE pycolmap.Camera of these pixels; K: [3, 3] float64.
+    """
+
+    def __init__(self, image: np.ndarray, camera: pycolmap.Camera):
+        self.image, self.camera = image, camera
+        self.K = intrinsics_matrix(camera)
+        self._features: dict[str, Features] = {}
+        self._scaled: dict[int, Frame] = {}
+        self._tensor: torch.Tensor | None = None
+
+    @classmethod
+    def from_query(cls, image: np.ndarray, camera: pycolmap.Camera, max_side: int | None) -> Frame:
+        """Undistort a query (any camera model) and downscale it to ``max_side`` (its longer side)."""
+        image, camera = as_pinhole(image, camera)
+        width, height = scaled_size(camera.width, camera.height, max_side)
+        image, camera = resize_image(image, camera, width, height)
+        return cls(image, camera)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.camera.width, self.camera.height
+
+    def tensor(self) -> torch.Tensor:
+        """[H, W, 3] float32 torch view of the pixels."""
+        if self._tensor is None:
+            self._tensor = torch.from_numpy(np.ascontiguousarray(self.image, dtype=np.float32))
+        return self._tensor
+
+    def features(self, conf: str | dict[str, Any]) -> Features:
+        """Local features of this image with a feature conf (computed once per conf)."""
+        key = json.dumps(conf, sort_keys=True)
+        if key not in self._features:
+            self._features[key] = extract(self.image, conf)
+        return self._features[key]
+
+    def scaled(self, max_side: int) -> Frame:
+        """This frame with its longer side at most ``max_side`` (cached; itself when already small enough)."""
+        width, height = scaled_size(*self.size, max_side)
+        if (width, height) == self.size:
+            return self
+        if max_side not in self._scaled:
+            image, camera = resize_image(self.image, self.camera, width, height)
+            self._scaled[max_side] = Frame(image, camera)
+        return self._scaled[max_side]

@@ -1,0 +1,245 @@
+"""The :class:`Localizer`: a query image and its intrinsics in, a 6-DoF pose out.
+
+Stages: coarse candidates (semantic retrieval of submaps, or poses given by the caller) -> candidate filter
+(renders at low resolution compared by PSNR, :mod:`.filtering`) -> refinement of the best kept candidates
+(``pnp`` / ``icomma`` / ``none``) -> choice of the refined pose whose render agrees best with the query (PnP
+inliers for ``pnp``, then PSNR; PSNR for ``icomma`` and ``none``). A query that cannot be refined gets its best
+coarse pose, ``success=False`` and the reason, as hloc falls back to the top retrieved image.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+import torch
+
+from .. import logger
+from ..errors import InputError
+from ..io import as_rigid, matrix_from_rigid, rigid_from_matrix
+from ..mapping import SplatMap
+from .config import LocalizerConf, make_conf
+from .filtering import candidate_psnrs, keep_mask
+from .frame import Frame
+from .icomma import refine_icomma
+from .pnp import refine_pnp
+from .rendering import psnr, render_numpy
+
+Coarse = Any  # a coarse pose: pycolmap.Rigid3d, [4, 4] array, {"cam_from_world", ...} or a retrieval.Candidate
+
+
+@contextlib.contextmanager
+def threads(num_threads: int | None) -> Iterator[None]:
+    """Run torch and numba with ``num_threads`` threads inside the block (None: unchanged)."""
+    if num_threads is None:
+        yield
+        return
+    import numba
+
+    before = torch.get_num_threads(), numba.get_num_threads()
+    torch.set_num_threads(num_threads)
+    numba.set_num_threads(min(num_threads, numba.config.NUMBA_NUM_THREADS))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before[0])
+        numba.set_num_threads(before[1])
+
+
+def _candidate(item: Coarse, source: str) -> dict[str, Any]:
+    """A candidate's log entry from a coarse pose (Rigid3d, [4, 4], a dict or a retrieval Candidate).
+
+    Keys: "cam_from_world" (coarse pose), "score" (retrieval's), "submap_id", "source" (retrieval method, "given"
+    or the mapping image of a pairs file), "psnr" (filter, dB), "kept", "refined" (pose or None), "num_inliers" /
+    "inlier_mask" (last PnP round), "match_inliers" / "num_matches" (matcher round), "refined_psnr",
+    "final_score" (what the choice maximises), "reason" (why it was not refined / accepted), "timings".
+    """
+    if isinstance(item, Mapping):
+        pose, score = item["cam_from_world"], item.get("score")
+        submap_id, source = item.get("submap_id"), item.get("source", source)
+    elif hasattr(item, "cam_from_world"):
+        pose, score, submap_id = item.cam_from_world, getattr(item, "score", None), getattr(item, "submap_id", None)
+    else:
+        pose, score, submap_id = item, None, None
+    return {"cam_from_world": as_rigid(pose), "score": score, "submap_id": submap_id, "source": source,
+            "psnr": None, "kept": True, "refined": None, "num_inliers": 0, "inlier_mask": np.zeros(0, dtype=bool),
+            "match_inliers": 0, "num_matches": 0, "refined_psnr": None, "final_score": None, "reason": None,
+            "timings": {}}
+
+
+class Localizer:
+    """Localizes query images against one map directory.
+
+    Args:
+        map_dir: a map directory written by ``sgloc map`` (with ``submaps/`` and ``retrieval/`` for semantic
+            retrieval; without them, pass coarse poses to :meth:`localize`).
+        conf: None (the ``pnp`` preset), a preset name in ``confs``, a dict of fields or a LocalizerConf.
+    Raises:
+        InputError: not a (complete) map directory, or an invalid conf.
+    """
+
+    def __init__(self, map_dir: str | Path, conf: LocalizerConf | str | dict[str, Any] | None = None):
+        self.conf = make_conf(conf)
+        self.map_dir = Path(map_dir)
+        self.map = SplatMap.load(self.map_dir, device=self.conf.device)
+        sides = [max(c.width, c.height) for c in self.map.reference.cameras.values()]
+        if not sides:
+            raise InputError("the map's reference model has no cameras", self.map_dir / "reference")
+        self.max_side = self.conf.max_side or max(sides)
+        self._retriever = None
+
+    @property
+    def retriever(self):
+        """The map's SemanticRetriever, loaded on first use (InputError when the map has no submaps)."""
+        if self._retriever is None:
+            from ..retrieval import SemanticRetriever  # the retrieval networks load only when needed
+
+            self._retriever = SemanticRetriever.load(self.map_dir, device=self.conf.device)
+        return self._retriever
+
+    @functools.cached_property
+    def reference_poses(self) -> dict[str, pycolmap.Rigid3d]:
+        """cam_from_world of the mapping images of the map's reference model, by image name."""
+        return {im.name: im.cam_from_world() for im in self.map.reference.images.values() if im.has_pose}
+
+    # --- the stages -------------------------------------------------------------------------------------------
+    def coarse_candidates(self, image: np.ndarray, camera: pycolmap.Camera) -> tuple[list[dict[str, Any]], dict]:
+        """The top-k submaps of semantic retrieval as candidates, and retrieval's method / reason."""
+        retrieval = self.retriever.retrieve(image, camera, k=self.conf.topk, method=self.conf.retrieval_method)
+        info = {"method": retrieval.method, "reason": retrieval.reason}
+        return [_candidate(c, retrieval.method) for c in retrieval], info
+
+    def filter(self, frame: Frame, candidates: list[dict[str, Any]]) -> list[int]:
+        """Score and mark the candidates (``psnr``, ``kept``); return the kept ones' indices, best PSNR first."""
+        if not self.conf.filter:
+            return list(range(len(candidates)))
+        small = frame.scaled(self.conf.filter_max_side)
+        poses = [matrix_from_rigid(c["cam_from_world"]) for c in candidates]
+        psnrs = candidate_psnrs(self.map, poses, small, self.conf.backend)
+        keep = keep_mask(psnrs, self.conf.min_psnr, self.conf.psnr_margin)
+        for c, value, kept in zip(candidates, psnrs, keep):
+            c["psnr"], c["kept"] = float(value), bool(kept)
+            if not kept:
+                c["reason"] = f"dropped by the PSNR filter ({value:.1f} dB, best {psnrs.max():.1f} dB)"
+        return [int(i) for i in np.argsort(-psnrs, kind="stable") if keep[i]]
+
+    def refine(self, frame: Frame, candidate: dict[str, Any]) -> None:
+        """Refine one candidate in place: ``refined``, ``num_inliers``, ``refined_psnr``, ``final_score``,
+        ``reason`` (None when the refinement succeeded)."""
+        conf = self.conf
+        pose = matrix_from_rigid(candidate["cam_from_world"])
+        if conf.refine == "pnp":
+            result = refine_pnp(self.map, frame, pose, conf)
+            candidate.update(num_inliers=result.num_inliers, match_inliers=result.match_inliers,
+                             num_matches=result.num_matches, inlier_mask=result.inlier_mask,
+                             iterations=result.iterations, reason=result.reason)
+            candidate["timings"].update(result.timings)
+            if not result.success:
+                return
+            pose = result.cam_from_world
+            if conf.pnp_icomma_steps:
+                polish = refine_icomma(self.map, frame, pose, conf, levels=conf.icomma.levels[-1:],
+                                       steps=(conf.pnp_icomma_steps,))
+                pose = polish.cam_from_world
+                candidate["timings"]["icomma"] = sum(polish.timings.values())
+        elif conf.refine == "icomma":
+            result = refine_icomma(self.map, frame, pose, conf)
+            candidate.update(iterations=result.steps, matching_rounds=result.matching_rounds)
+            candidate["timings"].update(result.timings)
+            pose = result.cam_from_world
+        refined_psnr = self.render_psnr(frame, pose)
+        if conf.refine == "icomma" and candidate["psnr"] is not None and refined_psnr < candidate["psnr"]:
+            candidate["reason"] = f"icomma made the render worse ({candidate['psnr']:.1f} -> {refined_psnr:.1f} dB)"
+            return
+        candidate.update(refined=rigid_from_matrix(pose), refined_psnr=refined_psnr)
+        candidate["final_score"] = float(candidate["match_inliers"]) if conf.refine == "pnp" else refined_psnr
+
+    def render_psnr(self, frame: Frame, cam_from_world: np.ndarray) -> float:
+        """PSNR (dB) of the render at ``cam_from_world`` [4, 4], at the filter's resolution."""
+        small = frame.scaled(self.conf.filter_max_side)
+        return psnr(render_numpy(self.map, cam_from_world, small.camera, self.conf.backend)["rgb"], small.image)
+
+    # --- the entry point --------------------------------------------------------------------------------------
+    def localize(self, image: np.ndarray, camera: pycolmap.Camera,
+                 coarse: Sequence[Coarse] | None = None) -> dict[str, Any]:
+        """Localize one query image.
+
+        Args:
+            image: HxWx3 float32 in [0, 1] (uint8 accepted), of the camera's size.
+            camera: its intrinsics, any COLMAP model (undistorted to PINHOLE here).
+            coarse: candidate poses (pycolmap.Rigid3d cam_from_world, or dicts with "cam_from_world" and optional
+                "score", "submap_id", "source"), best first; None: the map's semantic retrieval (top ``topk``).
+        Returns:
+            dict with "cam_from_world" (pycolmap.Rigid3d), "num_inliers" (int), "inlier_mask" (bool [M] over the
+            chosen candidate's 2D-3D matches), "candidates" (list of dicts, see :func:`_candidate`), "chosen"
+            (index into candidates), "timings" {"retrieval", "filter", "refine", "total"} in seconds, "success",
+            "reason" (None, or why the pose is a coarse one), "retrieval" (method and reason).
+        Raises:
+            InputError: the image does not fit its camera, the camera cannot be undistorted, no coarse candidate.
+        """
+        with threads(self.conf.num_threads):
+            return self._localize(image, camera, coarse)
+
+    def _localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None) -> dict:
+        start = time.perf_counter()
+        if np.asarray(image).dtype == np.uint8:
+            image = np.asarray(image, dtype=np.float32) / 255.0
+        frame = Frame.from_query(image, camera, self.max_side)
+        timings: dict[str, float] = {}
+        if coarse is None:
+            candidates, retrieval = self.coarse_candidates(image, camera)
+        else:
+            candidates, retrieval = [_candidate(c, "given") for c in coarse][: self.conf.topk], {"method": "given"}
+        if not candidates:
+            raise InputError("no coarse candidate pose (empty retrieval)")
+        timings["retrieval"] = time.perf_counter() - start
+        order = self.filter(frame, candidates)
+        timings["filter"] = time.perf_counter() - start - timings["retrieval"]
+        chosen = self.refine_and_choose(frame, candidates, order)
+        timings["refine"] = time.perf_counter() - start - timings["retrieval"] - timings["filter"]
+        best = candidates[chosen]
+        success = best["refined"] is not None
+        reason = None if success else f"no candidate could be refined, coarse pose kept ({best['reason']})"
+        if not success:
+            logger.debug(f"localize: {reason}")
+        timings["total"] = time.perf_counter() - start
+        return {
+            "cam_from_world": best["refined"] if success else best["cam_from_world"],
+            "num_inliers": int(best["num_inliers"]) if success else 0,
+            "inlier_mask": best["inlier_mask"] if success else np.zeros(0, dtype=bool),
+            "candidates": candidates, "chosen": chosen, "timings": timings, "success": success, "reason": reason,
+            "retrieval": retrieval,
+        }
+
+    def refine_and_choose(self, frame: Frame, candidates: list[dict[str, Any]], order: list[int]) -> int:
+        """Refine the best kept candidates (``order``), stopping early at a clearly right one; return the chosen
+        index: the best refined candidate, else the first of ``order`` (its coarse pose)."""
+        conf = self.conf
+        if conf.refine == "none":
+            for i in order:
+                c = candidates[i]
+                c.update(refined=c["cam_from_world"], refined_psnr=c["psnr"], final_score=c["psnr"])
+            return order[0]
+        for rank, i in enumerate(order):
+            c = candidates[i]
+            if rank >= conf.max_refine:
+                c["reason"] = f"not refined (max_refine={conf.max_refine})"
+                continue
+            start = time.perf_counter()
+            self.refine(frame, c)
+            c["timings"]["total"] = time.perf_counter() - start
+            if (conf.refine == "pnp" and c["refined"] is not None and c["match_inliers"] >= conf.accept_inliers
+                    and (c["psnr"] is None or c["refined_psnr"] >= c["psnr"] + conf.accept_psnr_gain)):
+                for j in order[rank + 1:]:
+                    candidates[j]["reason"] = "not refined (an earlier candidate was accepted)"
+                break
+        refined = [i for i in order if candidates[i]["refined"] is not None]
+        if not refined:
+            return order[0]
+        return max(refined, key=lambda i: (candidates[i]["final_score"], candidates[i]["refined_psnr"]))

@@ -1,0 +1,210 @@
+"""``pnp`` refinement: render RGB + depth at the pose, match query <-> render, lift the render's keypoints with the
+rendered depth, PnP + LO-RANSAC with pycolmap, and again from the new pose.
+
+The render is made in the query's own (working-resolution, pinhole) camera, so the query's keypoints and the
+lifted points are 2D-3D matches for that camera. The lifted points are exact world points of the map whatever the
+pose error, since they are lifted with the pose the render was made at; a closer pose only brings better matches
+(less viewpoint change), hence the iterations.
+
+- The first round matches with the feature matcher (``conf.feature_conf``, DISK+LightGlue by default), then moves the
+  matched query keypoints to sub-pixel positions by Lucas-Kanade (:func:`subpixel`).
+- Later rounds start from a pose that is already close, where the render and the query differ by a few pixels:
+  with ``conf.pnp_track`` they track corners of the render into the query by pyramidal Lucas-Kanade, checked
+  forwards and backwards (:func:`tracked_correspondences`), which costs milliseconds instead of a matcher call
+  and gives sub-pixel, denser correspondences; without it they match again.
+Pixel convention: COLMAP (top-left pixel centre at (0.5, 0.5)).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pycolmap
+
+from ..features import extract, match_features
+from ..io import matrix_from_rigid
+from ..mapping import SplatMap
+from .config import LocalizerConf
+from .frame import Frame
+from .geometry import lift, liftable, pose_change
+from .rendering import render_numpy
+
+
+@dataclass
+class Correspondences:
+    """2D-3D matches of one round: query keypoints [M, 2] (COLMAP px), world points [M, 3]; ``num_matches`` is
+    the count before lifting, ``depth_scale`` the median rendered depth (scene units)."""
+
+    points2D: np.ndarray
+    points3D: np.ndarray
+    num_matches: int
+    depth_scale: float
+
+
+@dataclass
+class PnPResult:
+    """The refined pose ``cam_from_world`` [4, 4] and the inliers of its last round (``inlier_mask`` [M] over that
+    round's 2D-3D matches); ``match_inliers`` / ``num_matches`` are those of the matcher round, which rank
+    candidates; rounds run; why it failed (``reason``; None on success); seconds per step."""
+
+    cam_from_world: np.ndarray
+    num_inliers: int = 0
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    match_inliers: int = 0
+    num_matches: int = 0
+    iterations: int = 0
+    reason: str | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.reason is None
+
+
+def _tick(timings: dict[str, float], key: str, start: float) -> float:
+    now = time.perf_counter()
+    timings[key] = timings.get(key, 0.0) + now - start
+    return now
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.round(np.clip(image, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+def _lucas_kanade(source: np.ndarray, target: np.ndarray, points: np.ndarray, guess: np.ndarray,
+                  levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Track ``points`` [M, 2] of ``source`` into ``target`` (uint8 gray) from ``guess`` [M, 2]; COLMAP px in
+    and out (the +0.5 offset cancels in OpenCV's pixel-centred convention). Returns (tracked [M, 2], ok [M])."""
+    tracked, status, _ = cv2.calcOpticalFlowPyrLK(
+        source, target, points.astype(np.float32).reshape(-1, 1, 2) - 0.5,
+        guess.astype(np.float32).reshape(-1, 1, 2) - 0.5, winSize=(15, 15), maxLevel=levels,
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    return tracked.reshape(-1, 2).astype(np.float64) + 0.5, status.reshape(-1) == 1
+
+
+def subpixel(render: np.ndarray, query: np.ndarray, render_points: np.ndarray, query_points: np.ndarray,
+             max_shift: float) -> np.ndarray:
+    """Query keypoints [M, 2] of matches, moved to where Lucas-Kanade tracks the render's keypoints.
+
+    Detectors place keypoints on the pixel grid, so once the render is close to the query both images yield the
+    same grid positions and PnP stops improving within half a pixel. Tracking each render keypoint's patch into
+    the query (starting from its matched keypoint) gives sub-pixel positions; a track that fails or moves farther
+    than ``max_shift`` pixels from the matched keypoint keeps the keypoint.
+    """
+    tracked, ok = _lucas_kanade(_gray(render), _gray(query), render_points, query_points, levels=1)
+    ok &= np.linalg.norm(tracked - query_points, axis=1) <= max_shift
+    return np.where(ok[:, None], tracked, query_points)
+
+
+def _lifted(render: dict[str, np.ndarray], render_points: np.ndarray, query_points: np.ndarray,
+            frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf, num_matches: int) -> Correspondences:
+    """Correspondences of the matches whose render point has a trustworthy depth."""
+    ok = liftable(render_points, render["depth"], render["alpha"], conf.min_alpha, conf.max_depth_jump)
+    visible = render["depth"][render["alpha"] > 0.5]
+    return Correspondences(
+        points2D=query_points[ok],
+        points3D=lift(render_points[ok], render["depth"], frame.K, cam_from_world),
+        num_matches=num_matches,
+        depth_scale=float(np.median(visible)) if visible.size else 1.0,
+    )
+
+
+def correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
+                    timings: dict[str, float]) -> Correspondences:
+    """Render at ``cam_from_world`` [4, 4], match the render with the query and lift the render's keypoints."""
+    start = time.perf_counter()
+    render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend)
+    start = _tick(timings, "render", start)
+    features = conf.feature_conf
+    query_features = frame.features(features)
+    render_features = extract(render["rgb"], features)
+    start = _tick(timings, "extract", start)
+    matches, _ = match_features(query_features, render_features, features)
+    start = _tick(timings, "match", start)
+    render_points = render_features.keypoints[matches[:, 1]].astype(np.float64)
+    query_points = query_features.keypoints[matches[:, 0]].astype(np.float64)
+    if conf.subpixel_px > 0 and len(matches):
+        query_points = subpixel(render["rgb"], frame.image, render_points, query_points, conf.subpixel_px)
+        _tick(timings, "subpixel", start)
+    return _lifted(render, render_points, query_points, frame, cam_from_world, conf, len(matches))
+
+
+def tracked_correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
+                            timings: dict[str, float]) -> Correspondences:
+    """Render at ``cam_from_world`` [4, 4] (close to the query's pose), track the render's corners into the query
+    by pyramidal Lucas-Kanade and keep the tracks that come back within ``conf.track_consistency_px``."""
+    start = time.perf_counter()
+    render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend)
+    start = _tick(timings, "render", start)
+    source, target = _gray(render["rgb"]), _gray(frame.image)
+    mask = (render["alpha"] >= conf.min_alpha).astype(np.uint8)
+    corners = cv2.goodFeaturesToTrack(source, maxCorners=conf.track_points, qualityLevel=0.01, minDistance=4,
+                                      mask=mask)
+    if corners is None:
+        _tick(timings, "track", start)
+        return Correspondences(np.zeros((0, 2)), np.zeros((0, 3)), 0, 1.0)
+    points = corners.reshape(-1, 2).astype(np.float64) + 0.5
+    tracked, ok = _lucas_kanade(source, target, points, points, levels=3)
+    back, ok_back = _lucas_kanade(target, source, tracked, points, levels=1)
+    ok &= ok_back & (np.linalg.norm(back - points, axis=1) <= conf.track_consistency_px)
+    _tick(timings, "track", start)
+    return _lifted(render, points[ok], tracked[ok], frame, cam_from_world, conf, int(len(points)))
+
+
+def estimate_pose(points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.Camera,
+                  max_error: float) -> dict | None:
+    """pycolmap LO-RANSAC PnP + refinement (``max_error`` in pixels); None when it finds no pose."""
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = max_error
+    options.ransac.random_seed = 0  # reproducible results and tests
+    # COLMAP's default gradient tolerance (1.0) stops the refinement far from the optimum when the residuals are
+    # sub-pixel, as they are against renders of the map
+    refinement = pycolmap.AbsolutePoseRefinementOptions(gradient_tolerance=1e-10, max_num_iterations=100)
+    return pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, options, refinement)
+
+
+def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf) -> PnPResult:
+    """Up to ``conf.pnp_iterations`` render -> match (or track) -> PnP rounds from ``cam_from_world`` [4, 4].
+
+    Matcher rounds repeat from each new pose until one finds ``conf.min_inliers`` inliers (a pose from too few
+    inliers may still be closer: its render matches better), for at most ``conf.max_match_rounds`` rounds and only
+    while a round finds at least half of them; the refinement fails when none succeeds. Then tracking rounds
+    (``conf.pnp_track``) or matcher rounds follow; one that finds fewer than ``conf.min_inliers``, or no pose,
+    ends the iterations and keeps the previous pose; one that moves the pose by less than ``conf.pnp_converged``
+    (radians + translation relative to the scene depth) is the last.
+    """
+    result = PnPResult(np.asarray(cam_from_world, dtype=np.float64), reason="no round ran")
+    pose = result.cam_from_world
+    for iteration in range(1, conf.pnp_iterations + 1):
+        matched = result.success  # a matcher round has succeeded: this round refines
+        round_fn = tracked_correspondences if matched and conf.pnp_track else correspondences
+        corr = round_fn(splat_map, frame, pose, conf, result.timings)
+        start = time.perf_counter()
+        ret = None
+        if len(corr.points2D) >= 4:
+            ret = estimate_pose(corr.points2D, corr.points3D, frame.camera, conf.pnp_max_error)
+        _tick(result.timings, "pnp", start)
+        num_inliers = 0 if ret is None else int(ret["num_inliers"])
+        if matched and num_inliers < conf.min_inliers:
+            break
+        if not matched:
+            if ret is None or num_inliers < max(result.match_inliers, 4):
+                if iteration == 1:
+                    result.reason = f"{len(corr.points2D)} liftable matches of {corr.num_matches}, no PnP pose"
+                break
+            result.match_inliers, result.num_matches = num_inliers, corr.num_matches
+            result.reason = (None if num_inliers >= conf.min_inliers
+                             else f"{num_inliers} PnP inliers (need {conf.min_inliers})")
+            if result.reason and (iteration >= conf.max_match_rounds or num_inliers < conf.min_inliers // 2):
+                break  # hopeless, or out of matcher rounds
+        new = matrix_from_rigid(ret["cam_from_world"])
+        change = pose_change(pose, new, corr.depth_scale)
+        result.cam_from_world, result.num_inliers, result.iterations = new, num_inliers, iteration
+        result.inlier_mask = np.asarray(ret["inlier_mask"], dtype=bool)
+        pose = new
+        if result.success and change < conf.pnp_converged:
+            break
+    return result

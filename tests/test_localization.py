@@ -1,0 +1,269 @@
+"""The fine stage on a small textured splat map: PSNR filter, pnp and icomma refinement, the Localizer."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from sgloc_colmap.errors import InputError
+from sgloc_colmap.evaluate import pose_errors
+from sgloc_colmap.io import matrix_from_rigid, rigid_from_matrix
+from sgloc_colmap.localization import Frame, Localizer, LocalizerConf, keep_mask, make_conf, refine_icomma, refine_pnp
+from sgloc_colmap.localization.geometry import apply_increment, lift, project
+from sgloc_colmap.localization.localizer import threads
+from sgloc_colmap.localization.rendering import render_numpy
+from sgloc_colmap.mapping import SplatMap
+from sgloc_colmap.mapping.splat_map import write_map
+
+WIDTH, HEIGHT, FOCAL = 160, 120, 130.0
+NUM_VIEWS = 6
+
+
+def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target`` (y down)."""
+    z = target - centre
+    z = z / np.linalg.norm(z)
+    x = np.cross([0.0, -1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    rot = np.stack([x, np.cross(z, x), z])
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rot, -rot @ centre
+    return out
+
+
+def textured_room(rng: np.random.Generator, spacing: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
+    """Points [N, 3] and colours [N, 3] of a back wall, a left wall and a floor with blocky random textures."""
+    points, colours = [], []
+    u, v = np.meshgrid(np.arange(-2.0, 2.0, spacing), np.arange(-1.5, 1.5, spacing))
+    u, v = u.ravel(), v.ravel()
+    for plane in range(3):
+        if plane == 0:
+            xyz = np.stack([u, v, np.full_like(u, 3.0)], 1)  # back wall
+        elif plane == 1:
+            xyz = np.stack([np.full_like(u, -2.0), v, u * 0.75 + 1.5], 1)  # left wall
+        else:
+            xyz = np.stack([u, np.full_like(u, 1.5), v + 1.5], 1)  # floor
+        colour = np.zeros((len(u), 3))
+        for block, weight in ((0.36, 0.5), (0.12, 0.35), (0.05, 0.15)):
+            cells = np.floor(u / block).astype(int) * 7919 + np.floor(v / block).astype(int)
+            _, index = np.unique(cells, return_inverse=True)
+            colour += weight * rng.random((index.max() + 1, 3))[index]
+        points.append(xyz)
+        colours.append(colour)
+    return np.concatenate(points), np.clip(np.concatenate(colours), 0, 1)
+
+
+def view_pose(i: int) -> np.ndarray:
+    """Mapping view ``i`` (queries use fractional ``i``): a camera sweeping in front of the back wall."""
+    angle = -0.3 + 0.6 * i / (NUM_VIEWS - 1)
+    centre = np.array([0.2 + 0.8 * math.sin(angle), -0.2 + 0.1 * math.cos(2 * angle), 0.9 + 0.2 * math.cos(angle)])
+    return look_at(centre, np.array([-1.2, 0.7, 2.8]))  # towards the corner of the walls and the floor
+
+
+def camera(width: int = WIDTH, height: int = HEIGHT, camera_id: int = 1) -> pycolmap.Camera:
+    return pycolmap.Camera(model="PINHOLE", width=width, height=height,
+                           params=[FOCAL * width / WIDTH, FOCAL * height / HEIGHT, width / 2, height / 2],
+                           camera_id=camera_id)
+
+
+def build_map(map_dir: Path, seed: int = 0) -> Path:
+    """Write a complete map directory of the textured room (no submaps / retrieval), reference views 0..5."""
+    rng = np.random.default_rng(seed)
+    xyz, rgb = textured_room(rng)
+    n = len(xyz)
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1.0
+    params = {
+        "means": torch.tensor(xyz, dtype=torch.float32),
+        "sh0": ((torch.tensor(rgb, dtype=torch.float32) - 0.5) / 0.28209479177387814)[:, None, :],
+        "shN": torch.zeros(n, 3, 3),  # degree 1 (the .ply reader needs f_rest fields)
+        "opacities": torch.full((n,), 4.0),
+        "scales": torch.full((n, 3), math.log(0.025)),
+        "quats": quats,
+        "identity": torch.zeros(n, 1),
+    }
+    reference = pycolmap.Reconstruction()
+    reference.add_camera_with_trivial_rig(camera())
+    for i in range(NUM_VIEWS):
+        image = pycolmap.Image(name=f"view_{i:02d}.png", keypoints=np.zeros((0, 2)), camera_id=1, image_id=i + 1)
+        reference.add_image_with_trivial_frame(image, rigid_from_matrix(view_pose(i)))
+    info = {"source": {"colmap": None, "images": None}, "images": {"train": [f"view_{i:02d}.png" for i in
+            range(NUM_VIEWS)], "heldout": []}}
+    write_map(map_dir, params, torch.zeros(n, dtype=torch.int64), torch.zeros(n), None,
+              torch.zeros(1, dtype=torch.int64), [], reference, info)
+    return map_dir
+
+
+def perturb(cam_from_world: np.ndarray, translation: float, degrees: float, seed: int = 0) -> np.ndarray:
+    """The pose moved by ``translation`` (scene units) and turned by ``degrees`` about random axes."""
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    xi = torch.tensor(np.concatenate([direction * translation, axis * math.radians(degrees)]))
+    return apply_increment(xi, torch.tensor(cam_from_world)).numpy()
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Localizer.localize runs on one thread (its default conf); the building blocks called directly do too."""
+    with threads(1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def room_map(tmp_path_factory) -> Path:
+    return build_map(tmp_path_factory.mktemp("localization") / "map")
+
+
+@pytest.fixture(scope="module")
+def splat_map(room_map) -> SplatMap:
+    return SplatMap.load(room_map)
+
+
+def query(splat_map: SplatMap, i: float, cam: pycolmap.Camera | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(rendered query image HxWx3, its GT cam_from_world) at fractional view position ``i``."""
+    pose = view_pose(i)
+    return render_numpy(splat_map, pose, cam or camera())["rgb"], pose
+
+
+def errors(estimate: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    return pose_errors(rigid_from_matrix(estimate), rigid_from_matrix(gt))
+
+
+def test_lift_and_project_are_inverse(splat_map):
+    pose = view_pose(2)
+    cam = camera()
+    render = render_numpy(splat_map, pose, cam)
+    rng = np.random.default_rng(0)
+    points2D = rng.uniform([20, 20], [WIDTH - 20, HEIGHT - 20], size=(50, 2))
+    K = np.array(cam.calibration_matrix())
+    world = lift(points2D, render["depth"], K, pose)
+    uv, z = project(torch.tensor(world), torch.tensor(pose), torch.tensor(K))
+    assert np.allclose(uv.numpy(), points2D, atol=1e-6)
+    assert (z.numpy() > 0).all()
+    # the lifted points lie on the room's planes (back wall z = 3, left wall x = -2, floor y = 1.5)
+    on_plane = np.min(np.abs(np.stack([world[:, 2] - 3.0, world[:, 0] + 2.0, world[:, 1] - 1.5])), axis=0)
+    assert np.median(on_plane) < 0.02
+
+
+def test_psnr_filter_never_drops_all():
+    assert keep_mask(np.array([3.0, 4.0, 2.0]), min_psnr=20.0, margin=1.0).tolist() == [False, True, False]
+    assert keep_mask(np.array([25.0, 24.0, 18.0]), min_psnr=10.0, margin=3.0).tolist() == [True, True, False]
+    assert keep_mask(np.array([]), 10.0, 3.0).tolist() == []
+
+
+def test_pnp_recovers_a_perturbed_pose(splat_map):
+    image, gt = query(splat_map, 2.5)
+    start = perturb(gt, 0.08, 4.0, seed=1)
+    t0, r0 = errors(start, gt)
+    frame = Frame(image, camera())
+    result = refine_pnp(splat_map, frame, start, make_conf())
+    t1, r1 = errors(result.cam_from_world, gt)
+    assert result.success, result.reason
+    assert result.num_inliers >= 50 and result.inlier_mask.sum() == result.num_inliers
+    assert t1 < 0.01 and r1 < 0.3, (t0, r0, t1, r1)
+
+
+def test_icomma_reduces_the_pose_error(splat_map):
+    image, gt = query(splat_map, 1.5)
+    start = perturb(gt, 0.06, 2.0, seed=2)
+    t0, r0 = errors(start, gt)
+    conf = make_conf("icomma", icomma={"levels": (0.5, 1.0), "steps": (40, 30)})
+    result = refine_icomma(splat_map, Frame(image, camera()), start, conf)
+    t1, r1 = errors(result.cam_from_world, gt)
+    assert result.steps > 0 and result.matching_rounds > 0
+    assert t1 < 0.5 * t0 and r1 < 0.5 * r0, (t0, r0, t1, r1)
+
+
+def test_icomma_pixel_loss_alone_reduces_the_error(splat_map):
+    image, gt = query(splat_map, 3.0)
+    start = perturb(gt, 0.03, 1.0, seed=3)
+    t0, r0 = errors(start, gt)
+    conf = make_conf("icomma", icomma={"lambda_match": 0.0, "levels": (0.5, 1.0), "steps": (30, 20)})
+    result = refine_icomma(splat_map, Frame(image, camera()), start, conf)
+    t1, r1 = errors(result.cam_from_world, gt)
+    assert result.matching_rounds == 0
+    assert t1 + 0.01 * r1 < t0 + 0.01 * r0, (t0, r0, t1, r1)
+
+
+def test_localizer_chooses_the_right_candidate(room_map, splat_map):
+    localizer = Localizer(room_map)
+    image, gt = query(splat_map, 3.5)
+    far = view_pose(0)  # looks elsewhere: a wrong coarse candidate
+    coarse = [rigid_from_matrix(far), rigid_from_matrix(perturb(gt, 0.1, 5.0, seed=4)),
+              {"cam_from_world": rigid_from_matrix(perturb(gt, 0.15, 8.0, seed=5)), "score": 0.5, "source": "x"}]
+    out = localizer.localize(image, camera(), coarse=coarse)
+    assert out["success"] and out["reason"] is None
+    assert out["chosen"] in (1, 2)
+    t, r = errors(matrix_from_rigid(out["cam_from_world"]), gt)
+    assert t < 0.01 and r < 0.3
+    assert out["num_inliers"] == out["candidates"][out["chosen"]]["num_inliers"] >= localizer.conf.min_inliers
+    assert out["inlier_mask"].dtype == bool and out["inlier_mask"].sum() == out["num_inliers"]
+    assert set(out["timings"]) >= {"retrieval", "filter", "refine", "total"}
+    assert all(c["psnr"] is not None for c in out["candidates"])
+    assert out["candidates"][2]["source"] == "x"
+
+
+def test_localizer_undistorts_and_rescales_queries(room_map, splat_map):
+    """A query at twice the map's resolution with a SIMPLE_RADIAL camera (zero distortion) localizes as well."""
+    localizer = Localizer(room_map)
+    big = pycolmap.Camera(model="SIMPLE_RADIAL", width=2 * WIDTH, height=2 * HEIGHT,
+                          params=[2 * FOCAL, WIDTH, HEIGHT, 0.0])
+    image, gt = query(splat_map, 4.2, camera(2 * WIDTH, 2 * HEIGHT))
+    out = localizer.localize(image, big, coarse=[rigid_from_matrix(perturb(gt, 0.08, 4.0, seed=6))])
+    t, r = errors(matrix_from_rigid(out["cam_from_world"]), gt)
+    assert out["success"] and t < 0.01 and r < 0.3
+
+
+def test_pnp_finished_by_icomma_steps(room_map, splat_map):
+    localizer = Localizer(room_map, {"preset": "pnp+icomma", "pnp_icomma_steps": 5})
+    image, gt = query(splat_map, 0.7)
+    out = localizer.localize(image, camera(), coarse=[rigid_from_matrix(perturb(gt, 0.05, 3.0, seed=8))])
+    t, r = errors(matrix_from_rigid(out["cam_from_world"]), gt)
+    assert out["success"] and "icomma" in out["candidates"][0]["timings"]
+    assert t < 0.01 and r < 0.3
+
+
+def test_failed_refinement_falls_back_to_the_coarse_pose(room_map, splat_map):
+    localizer = Localizer(room_map, {"refine": "pnp"})
+    noise = np.random.default_rng(0).random((HEIGHT, WIDTH, 3)).astype(np.float32)  # matches nothing
+    coarse = [rigid_from_matrix(view_pose(1)), rigid_from_matrix(view_pose(4))]
+    out = localizer.localize(noise, camera(), coarse=coarse)
+    assert not out["success"] and "coarse pose kept" in out["reason"]
+    assert out["num_inliers"] == 0 and len(out["inlier_mask"]) == 0
+    chosen = out["candidates"][out["chosen"]]
+    assert np.allclose(matrix_from_rigid(out["cam_from_world"]), matrix_from_rigid(chosen["cam_from_world"]))
+
+
+def test_none_mode_and_coarse_preset(room_map, splat_map):
+    image, gt = query(splat_map, 2.0)
+    coarse = [rigid_from_matrix(view_pose(5)), rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=7))]
+    out = Localizer(room_map, "none").localize(image, camera(), coarse=coarse)
+    assert out["success"] and out["chosen"] == 1  # the filter's best render
+    out = Localizer(room_map, "coarse").localize(image, camera(), coarse=coarse)
+    assert out["chosen"] == 0 and out["candidates"][0]["psnr"] is None  # no rendering: the first candidate
+
+
+def test_bad_queries_and_confs_are_clear_errors(room_map, splat_map, tmp_path):
+    localizer = Localizer(room_map)
+    image, gt = query(splat_map, 2.0)
+    with pytest.raises(InputError, match="intrinsics say"):
+        localizer.localize(image, camera(WIDTH + 10, HEIGHT), coarse=[rigid_from_matrix(gt)])
+    with pytest.raises(InputError, match="no coarse candidate"):
+        localizer.localize(image, camera(), coarse=[])
+    with pytest.raises(InputError, match="no submaps"):
+        localizer.localize(image, camera())  # semantic retrieval needs submaps
+    with pytest.raises(InputError, match="refine must be"):
+        make_conf({"refine": "magic"})
+    with pytest.raises(InputError, match="unknown localizer option"):
+        make_conf({"topk": 3, "nope": 1})
+    with pytest.raises(InputError, match="not a map directory"):
+        Localizer(tmp_path)
+    assert isinstance(make_conf(LocalizerConf(topk=2), refine="icomma"), LocalizerConf)

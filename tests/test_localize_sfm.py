@@ -1,0 +1,160 @@
+"""The hloc-shaped batch entry point: results and logs files, pairs files, bad queries, resume, CLI arguments."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sgloc_colmap.localize_sfm as localize_sfm
+from sgloc_colmap.errors import InputError
+from sgloc_colmap.evaluate import pose_errors
+from sgloc_colmap.io import matrix_from_rigid, parse_poses, read_logs, rigid_from_matrix, write_image, write_pairs
+from sgloc_colmap.localization.localizer import threads
+from sgloc_colmap.mapping import SplatMap
+
+from .test_localization import HEIGHT, WIDTH, build_map, query, view_pose
+
+QUERIES = {"seq-a/q0.png": 1.5, "seq-a/q1.png": 2.5, "seq-a/q2.png": 3.5}
+INTRINSICS = f"PINHOLE {WIDTH} {HEIGHT} 130.0 130.0 {WIDTH / 2} {HEIGHT / 2}"
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    with threads(1):
+        yield
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("localize_sfm")
+    map_dir = build_map(root / "map")
+    splat_map = SplatMap.load(map_dir)
+    gt = {}
+    for name, position in QUERIES.items():
+        image, gt[name] = query(splat_map, position)
+        write_image(root / "images" / name, image)
+    queries = root / "queries.txt"
+    queries.write_text("".join(f"{name} {INTRINSICS}\n" for name in QUERIES))
+    pairs = root / "pairs.txt"  # the two mapping views around each query, nearest first
+    write_pairs(pairs, [(name, f"view_{round(p + d):02d}.png") for name, p in QUERIES.items() for d in (0.4, -0.6)])
+    return {"root": root, "map": map_dir, "images": root / "images", "queries": queries, "pairs": pairs, "gt": gt}
+
+
+def run(scene: dict, results: Path, **kwargs) -> dict:
+    kwargs.setdefault("queries", scene["queries"])
+    return localize_sfm.main(scene["map"], kwargs.pop("queries"), scene["pairs"], None, None, results,
+                             images=scene["images"], **kwargs)
+
+
+def test_batch_writes_hloc_results_and_logs(scene, tmp_path):
+    results = tmp_path / "results.txt"
+    logs = run(scene, results)
+    poses = parse_poses(results)
+    assert sorted(poses) == sorted(name.split("/")[-1] for name in QUERIES)  # hloc writes bare file names
+    for name, gt in scene["gt"].items():
+        t, r = pose_errors(poses[name.split("/")[-1]], rigid_from_matrix(gt))
+        assert t < 0.01 and r < 0.3, (name, t, r)
+    stored = read_logs(results)
+    assert set(stored) >= {"loc", "retrieval", "features", "matches", "reference_sfm", "conf"}
+    assert stored["features"] is None and stored["conf"]["refine"] == "pnp"
+    for name in QUERIES:
+        entry = stored["loc"][name]
+        assert entry["success"] and entry["reason"] is None
+        assert entry["PnP_ret"]["num_inliers"] >= 12 and entry["db"][0].startswith("view_")
+        assert {"load", "retrieval", "filter", "refine", "total"} <= set(entry["timings"])
+        assert entry["candidates"][entry["chosen"]]["psnr"] is not None
+    assert logs["loc"].keys() == stored["loc"].keys()
+
+
+def test_bad_queries_are_logged_and_the_batch_continues(scene, tmp_path):
+    images = scene["images"]
+    (images / "broken.png").write_bytes(b"not an image")
+    queries = tmp_path / "queries.txt"
+    queries.write_text(f"seq-a/q1.png {INTRINSICS}\nmissing.png {INTRINSICS}\nbroken.png {INTRINSICS}\n"
+                       f"seq-a/q2.png PINHOLE 200 150 130 130 100 75\nunpaired.png {INTRINSICS}\n")
+    pairs = tmp_path / "pairs.txt"
+    write_pairs(pairs, [(q, "view_02.png") for q in ("seq-a/q1.png", "missing.png", "broken.png", "seq-a/q2.png")])
+    results = tmp_path / "results.txt"
+    localize_sfm.main(scene["map"], queries, pairs, None, None, results, images=images, refine="none")
+    logs = read_logs(results)["loc"]
+    assert logs["seq-a/q1.png"]["success"]
+    assert "image not found" in logs["missing.png"]["reason"]
+    assert "cannot decode" in logs["broken.png"]["reason"]
+    assert "intrinsics say 200x150" in logs["seq-a/q2.png"]["reason"]
+    assert "not in the retrieval pairs" in logs["unpaired.png"]["reason"]
+    poses = parse_poses(results)
+    # bad images fall back to their top retrieved image's pose; a query without candidates gets no pose
+    assert set(poses) == {"q1.png", "missing.png", "broken.png", "q2.png"}
+    assert np.allclose(matrix_from_rigid(poses["missing.png"]), view_pose(2), atol=1e-5)
+
+
+def test_resume_skips_localized_queries(scene, tmp_path, monkeypatch):
+    first = tmp_path / "first.txt"
+    first.write_text(f"seq-a/q0.png {INTRINSICS}\n")
+    results = tmp_path / "results.txt"
+    run(scene, results, queries=first, refine="none")
+    seen = []
+    original = localize_sfm.localize_query
+
+    def spy(localizer, name, *args):
+        seen.append(name)
+        return original(localizer, name, *args)
+
+    monkeypatch.setattr(localize_sfm, "localize_query", spy)
+    run(scene, results, refine="none", resume=True)
+    assert seen == ["seq-a/q1.png", "seq-a/q2.png"]
+    assert len(parse_poses(results)) == 3 and len(read_logs(results)["loc"]) == 3
+
+
+def test_interrupted_batch_keeps_finished_queries(scene, tmp_path, monkeypatch):
+    results = tmp_path / "results.txt"
+    original = localize_sfm.localize_query
+
+    def interrupt_on_second(localizer, name, *args):
+        if name == "seq-a/q1.png":
+            raise KeyboardInterrupt
+        return original(localizer, name, *args)
+
+    monkeypatch.setattr(localize_sfm, "localize_query", interrupt_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        run(scene, results, refine="none")
+    assert list(parse_poses(results)) == ["q0.png"]  # written whole, with what was done
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_clear_errors_for_bad_batch_input(scene, tmp_path):
+    results = tmp_path / "results.txt"
+    with pytest.raises(InputError, match="features and matches must be None"):
+        localize_sfm.main(scene["map"], scene["queries"], scene["pairs"], tmp_path / "f.h5", None, results,
+                          images=scene["images"])
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# no queries\n")
+    with pytest.raises(InputError, match="empty"):
+        run(scene, results, queries=empty)
+    incomplete = tmp_path / "incomplete"
+    incomplete.mkdir()
+    (incomplete / "splats.ply").write_bytes(b"")
+    with pytest.raises(InputError, match="not a map directory"):
+        localize_sfm.main(incomplete, scene["queries"], scene["pairs"], None, None, results, images=scene["images"])
+    with pytest.raises(InputError, match="no submaps"):  # semantic retrieval needs the map's submaps
+        localize_sfm.main(scene["map"], scene["queries"], None, None, None, results, images=scene["images"])
+    with pytest.raises(InputError, match="image folder not found"):
+        localize_sfm.main(scene["map"], scene["queries"], scene["pairs"], None, None, results,
+                          images=tmp_path / "nowhere")
+    assert not results.exists()
+
+
+def test_cli_arguments_reach_main(monkeypatch, tmp_path):
+    received = {}
+    monkeypatch.setattr(localize_sfm, "main", lambda *args, **kwargs: received.update(args=args, kwargs=kwargs))
+    parser = argparse.ArgumentParser()
+    localize_sfm.add_arguments(parser)
+    args = parser.parse_args(["--map", "m", "--queries", "q.txt", "--images", "im", "--results", "r.txt",
+                              "--retrieval", "p.txt", "--refine", "icomma", "--topk", "3", "--resume"])
+    localize_sfm.run_from_args(args)
+    assert received["args"] == (Path("m"), Path("q.txt"), Path("p.txt"), None, None, Path("r.txt"))
+    assert received["kwargs"]["refine"] == "icomma" and received["kwargs"]["topk"] == 3
+    assert received["kwargs"]["resume"] and received["kwargs"]["images"] == Path("im")
