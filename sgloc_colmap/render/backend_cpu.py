@@ -25,6 +25,7 @@ and cached on disk (``cache=True``), so later processes load them in well under 
 from __future__ import annotations
 
 import math
+import os
 from typing import NamedTuple, Optional
 
 import numba
@@ -35,6 +36,13 @@ from torch import Tensor
 
 from .backend_torch import ALPHA_MAX, ALPHA_MIN, T_MIN
 from .projection import tile_grid
+
+# Numba's default OpenMP layer leaves its worker threads spinning after each parallel region; on a small CPU they
+# then take the cores from torch's own OpenMP pool and every torch op after a render ran ~10x slower (SSIM in
+# mapping: 0.05 s -> 0.55 s at 384x256 on 2 cores). The workqueue layer's workers sleep. A user's
+# NUMBA_THREADING_LAYER still wins.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 N_FIXED = 8  # gradient slots before the colour channels: d_xy (2), d_conic (3), d_opacity, |d_xy| (2)
 # Skip the exp() when sigma > log(255 * opacity) + margin: alpha is then surely < 1/255; the margin keeps the
