@@ -74,8 +74,8 @@ class LocalizerConf:
     # Execution
     device: str = "cpu"
     backend: str | None = None  # renderer backend (None: sgloc_colmap.render's automatic choice)
-    num_threads: int | None = 1  # torch and numba threads while localizing (None: leave them as they are): on
-    # two busy cores, one thread renders and matches 3-20x faster than two competing for them
+    num_threads: int | None = None  # torch and numba threads while localizing (None: leave them as they are);
+    # on an idle 2-core CPU two threads take a 640x480 pnp query from ~3.4 s to ~2.1 s, on busy cores 1 is faster
 
     @property
     def feature_conf(self) -> str | dict[str, Any]:
