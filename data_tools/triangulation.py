@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -110,7 +111,11 @@ def main(
         pixels, camera = load_image(image_dir / image.name, image.camera, max_side=max_side)
         feats = extract(pixels, conf)
         scale = np.array([image.camera.width / camera.width, image.camera.height / camera.height])
-        feats.keypoints = (feats.keypoints * scale).astype(np.float32)
+        # Back to the model's full-resolution pixels, image size (LightGlue normalises by it) and SIFT sizes too.
+        feats = dataclasses.replace(
+            feats, keypoints=(feats.keypoints * scale).astype(np.float32),
+            image_size=(image.camera.width, image.camera.height),
+            scales=None if feats.scales is None else (feats.scales * scale.mean()).astype(np.float32))
         features[image.image_id] = feats
 
     pairs = pairs_from_poses(images, num_neighbors, max_angle)

@@ -43,3 +43,12 @@ def test_pairs_and_epipolar_errors():
     assert epipolar_errors(uv0, uv1, im0, im1)[0] < 1e-6
     shifted = epipolar_errors(uv0, uv1 + np.array([[3.0, 0.0]]), im0, im1)[0]
     assert 0.1 < shifted <= 3.0 + 1e-6
+
+
+def test_triangulation_at_reduced_resolution(tmp_path):
+    """Features extracted at 384 px are triangulated in the model's full-resolution (768 px) pixels."""
+    herzjesu = shared_dataset("herzjesu_p8")
+    reconstruction = main(herzjesu / "gt", herzjesu / "images", tmp_path / "tri", conf="disk+lightglue",
+                          num_neighbors=2, max_side=384)
+    assert reconstruction.num_points3D() > 300
+    assert reconstruction.compute_mean_reprojection_error() < 3.0  # full-resolution pixels

@@ -1,0 +1,199 @@
+"""Localization benchmark: sgloc (refine pnp, and none for reference) side by side with an hloc-style
+structure-based baseline built from the same matcher (benchmarks/hloc_baseline.py), in one run. Prints a
+markdown table: median cm / deg, recall (5 cm, 5 deg) and seconds per query per stage.
+
+Datasets (``--datasets``; everything is cached under ``--work-dir`` and reused by the next run):
+- ``demo``: the generated room (data_tools.synthetic_scene, 7-Scenes layout) converted with depth-backprojected
+  points, mapped from every 3rd training frame; queries: evenly spaced test frames.
+- ``7scenes``: ../shared/datasets/7scenes_redkitchen/sfm_pgt (SfM pseudo ground truth): map from frames 0-395,
+  query frames 400-495.
+- ``castle`` / ``herzjesu``: ../shared/datasets/castle_p19 and herzjesu_p8: map from the even images, query the
+  odd ones; ground truth in gt/.
+Real datasets: the query images are taken out and the rest re-triangulated with known poses
+(recipes.colmap_project.split_project, DISK+LightGlue), so no query observation shapes the map; that model seeds
+the map and is the baseline's 3D structure. The demo's baseline model is the known-pose triangulation of the
+map's own images.
+
+Baseline: the query is matched to the mapping images paired with it (``--baseline-pairs``: ``retrieval``, the
+nearest mapping views of the semantic retrieval's top submaps, hloc's pairs_from_retrieval with our retriever,
+10 per query; ``all``: every mapping image; ``auto``: all when the map has at most 20 images), 2D-3D through the
+triangulated tracks, pycolmap LO-RANSAC PnP. Its retrieval stage is timed separately.
+
+    python benchmarks/localize.py [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
+        [--iterations N] [--max-queries N] [--modes pnp none]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+# Run as a script: recipes/ and this folder are not installed packages (and site-packages may hold another
+# "benchmarks" package), so both go on the path by location.
+sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
+
+import hloc_baseline  # noqa: E402
+from recipes import colmap_project, steps  # noqa: E402
+from sgloc_colmap import logger  # noqa: E402
+from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs  # noqa: E402
+
+DATASETS_DIR = ROOT.parent / "shared" / "datasets"
+FEATURES = "disk+lightglue"
+
+
+@dataclass
+class Prepared:
+    """A dataset ready to localize: map, baseline model, queries (hloc list + names) and ground truth."""
+
+    map_dir: Path
+    baseline_model: Path
+    images: Path
+    queries: Path
+    list_test: Path
+    gt: Path
+
+
+def prepare_demo(work: Path, args: argparse.Namespace) -> Prepared:
+    from data_tools import seven_scenes, synthetic_scene
+
+    scene, converted = work / "scene", work / "converted"
+    if not (converted / "conversion.json").is_file():
+        synthetic_scene.main(scene, layout="7scenes", overwrite=True)
+        seven_scenes.main(scene, converted)
+    map_dir = steps.build_map(converted / "sfm", scene, work / "map", args.preset, args.iterations or 1000,
+                              every=3)
+    info = load_reconstruction(map_dir / "reference")
+    posed = work / "baseline_posed"
+    if not steps.has_model(work / "baseline_sfm"):
+        posed.mkdir(parents=True, exist_ok=True)
+        names = {im.name for im in info.images.values()}
+        colmap_project.posed_subset(load_reconstruction(converted / "sfm"), names).write_text(posed)
+    baseline = steps.triangulate(posed, scene, work / "baseline_sfm", FEATURES, num_neighbors=args.num_neighbors)
+    return Prepared(map_dir, baseline, scene, converted / "queries_with_intrinsics.txt",
+                    converted / "list_test.txt", converted / "gt")
+
+
+def prepare_project(work: Path, args: argparse.Namespace, model: Path, images: Path, query_names: list[str],
+                    mapping_names: list[str]) -> Prepared:
+    project = colmap_project.split_project(model, images, work, query_names, FEATURES,
+                                           num_neighbors=args.num_neighbors, mapping_names=mapping_names)
+    map_dir = steps.build_map(project.mapping_model, images, work / "map", args.preset, args.iterations)
+    return Prepared(map_dir, project.mapping_model, images, project.queries, project.list_test, model)
+
+
+def prepare(name: str, work: Path, args: argparse.Namespace) -> Prepared:
+    if name == "demo":
+        return prepare_demo(work, args)
+    if name == "7scenes":
+        model = DATASETS_DIR / "7scenes_redkitchen" / "sfm_pgt"
+        names = sorted(im.name for im in load_reconstruction(model).images.values())
+        frame = {n: int(n.split("frame-")[1][:6]) for n in names}
+        mapping = [n for n in names if frame[n] <= 395][::args.map_every]
+        return prepare_project(work, args, model, model.parent, [n for n in names if 400 <= frame[n] <= 495],
+                               mapping)
+    folder = DATASETS_DIR / {"castle": "castle_p19", "herzjesu": "herzjesu_p8"}[name]
+    names = sorted(im.name for im in load_reconstruction(folder / "gt").images.values())
+    return prepare_project(work, args, folder / "gt", folder / "images", names[1::2], names[0::2])
+
+
+def mean_stages(entries: dict[str, Any]) -> dict[str, float]:
+    """Mean seconds per stage over the queries of a logs dict (hloc's ``{"loc": {name: {...}}}`` or flat)."""
+    entries = entries.get("loc", entries)
+    timings = [e["timings"] for e in entries.values() if isinstance(e, dict) and "timings" in e]
+    return {k: float(np.mean([t.get(k, 0.0) for t in timings])) for k in (timings[0] if timings else {})}
+
+
+def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_test: Path, topk: int) -> dict:
+    results = work / f"results_sgloc_{mode}_{queries.stem}.txt"
+    start = time.perf_counter()
+    steps.localize(prepared.map_dir, queries, prepared.images, results, mode, topk)
+    wall = time.perf_counter() - start
+    metrics = steps.evaluate(prepared.gt, results, list_test)
+    stages = mean_stages(read_logs(results))
+    stages.setdefault("total", wall / max(metrics["num_images"], 1))
+    return {"metrics": metrics, "stages": stages}
+
+
+def baseline_pairs(prepared: Prepared, work: Path, queries: Path, choice: str) -> tuple[Path | None, float]:
+    """(pairs file or None for all mapping images, retrieval seconds per query)."""
+    num_mapping = load_reconstruction(prepared.baseline_model).num_reg_images()
+    if choice == "all" or (choice == "auto" and num_mapping <= 20):
+        return None, 0.0
+    from sgloc_colmap import pairs_from_semantic_retrieval
+
+    pairs = work / f"pairs_semantic10_{queries.stem}.txt"
+    start = time.perf_counter()
+    pairs_from_semantic_retrieval.main(prepared.map_dir, queries, pairs, num_matched=10, images=prepared.images)
+    return pairs, (time.perf_counter() - start) / len(parse_image_list(queries))
+
+
+def run_baseline(prepared: Prepared, work: Path, queries: Path, list_test: Path, choice: str) -> dict:
+    pairs, retrieval_s = baseline_pairs(prepared, work, queries, choice)
+    results = work / f"results_baseline_{'all' if pairs is None else 'semantic10'}_{queries.stem}.txt"
+    outputs = hloc_baseline.main(prepared.baseline_model, queries, results, prepared.images, pairs,
+                                 conf=FEATURES, cache=work / "baseline_reference.pkl")
+    metrics = steps.evaluate(prepared.gt, results, list_test)
+    stages = {k: float(np.mean([o["timings"][k] for o in outputs.values()])) for k in ("extract", "match", "pnp",
+                                                                                         "total")}
+    stages["retrieval"] = retrieval_s
+    stages["total"] += retrieval_s
+    return {"metrics": metrics, "stages": stages, "pairs": "all mapping images" if pairs is None else "semantic 10"}
+
+
+def format_stages(stages: dict[str, float]) -> str:
+    parts = [f"{k} {v:.2f}" for k, v in stages.items() if k != "total"]
+    return f"{stages.get('total', float('nan')):.2f} ({', '.join(parts)})"
+
+
+def print_table(rows: list[tuple[str, str, dict]]) -> None:
+    print("\n| dataset | method | localized | median t (cm) | median R (deg) | recall (5cm,5deg) "
+          "| s / query (stages) |\n|---|---|---|---|---|---|---|")
+    for dataset, method, row in rows:
+        m = row["metrics"]
+        print(f"| {dataset} | {method} | {m['num_localized']}/{m['num_images']} | {m['median_t_cm']:.2f} "
+              f"| {m['median_R_deg']:.3f} | {m['recall']['5cm_5deg'] * 100:.1f}% | {format_stages(row['stages'])} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--datasets", nargs="+", choices=("demo", "7scenes", "castle", "herzjesu"),
+                        default=["demo", "7scenes", "castle", "herzjesu"])
+    parser.add_argument("--work-dir", type=Path, default=ROOT / "outputs" / "bench_localize")
+    parser.add_argument("--preset", default="cpu", help="mapping preset")
+    parser.add_argument("--iterations", type=int, help="mapping iterations (default: the preset's; demo 1000)")
+    parser.add_argument("--max-queries", type=int, help="evenly spaced queries per dataset (default: all)")
+    parser.add_argument("--map-every", type=int, default=1, help="7scenes: map from every n-th of frames 0-395")
+    parser.add_argument("--num-neighbors", type=int, default=10, help="pairs per image in known-pose triangulation")
+    parser.add_argument("--modes", nargs="+", choices=steps.REFINE_MODES, default=["pnp", "none"])
+    parser.add_argument("--topk", type=int, default=5)
+    parser.add_argument("--baseline-pairs", choices=("auto", "retrieval", "all"), default="auto")
+    parser.add_argument("--quick", action="store_true", help="5 queries per dataset, 500 mapping iterations, pnp only")
+    args = parser.parse_args()
+    if args.quick:
+        args.max_queries, args.iterations, args.modes = args.max_queries or 5, args.iterations or 500, ["pnp"]
+    rows = []
+    for name in args.datasets:
+        work = (args.work_dir / name).resolve()
+        work.mkdir(parents=True, exist_ok=True)
+        prepared = prepare(name, work, args)
+        queries, list_test = steps.subsample_queries(prepared.queries, prepared.list_test, work, args.max_queries)
+        for mode in args.modes:
+            rows.append((name, f"sgloc {mode}", run_sgloc(prepared, mode, work, queries, list_test, args.topk)))
+        baseline = run_baseline(prepared, work, queries, list_test, args.baseline_pairs)
+        rows.append((name, f"baseline ({baseline['pairs']})", baseline))
+        logger.info(f"[bench] {name} done")
+    print(f"\nmapping preset {args.preset}, iterations {args.iterations or 'preset (demo: 1000)'}, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, features {FEATURES}")
+    print_table(rows)
+
+
+if __name__ == "__main__":
+    main()
