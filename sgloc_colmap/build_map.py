@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from . import logger, mapping
-from .mapping.splat_map import MAP_JSON
+from .mapping.splat_map import MAP_JSON, read_map_info
 from .retrieval import make_retrieval_conf, train_retrieval
 from .retrieval.storage import INFO as RETRIEVAL_INFO
 from .retrieval.storage import RETRIEVAL_DIR
@@ -55,18 +55,19 @@ def main(
     out = Path(out)
     # Validate the downstream configurations first: a typo must not cost a mapping run.
     submap_conf, retrieval_conf = make_submap_conf(submaps), make_retrieval_conf(retrieval)
-    done = resume and (out / MAP_JSON).is_file() and (out / SUBMAPS_DIR / SUBMAPS_JSON).is_file()
-    if resume and (out / MAP_JSON).is_file():
+    mapped = resume and (out / MAP_JSON).is_file()
+    if mapped:
         logger.info(f"{out / MAP_JSON} exists: mapping done, resuming after it")
-        info = mapping.SplatMap.load(out).info
+        info = read_map_info(out)
     else:
         info = mapping.main(colmap, images, out, preset, max_side, iterations, every, image_list, seed, resume,
                             overwrite, **mapping_overrides)
-        done = False  # new splats: the submaps and the model of an older run no longer fit them
-    num_submaps = len(load_submaps(out) if done else build_submaps(out, submap_conf))
+    # Later stages are kept only on splats this call did not (re)build: new splats need new submaps and model.
+    keep_submaps = mapped and (out / SUBMAPS_DIR / SUBMAPS_JSON).is_file()
+    num_submaps = len(load_submaps(out) if keep_submaps else build_submaps(out, submap_conf))
     retrieval_info = None
     if train_retrieval_model:
-        if done and (out / RETRIEVAL_DIR / RETRIEVAL_INFO).is_file():
+        if keep_submaps and (out / RETRIEVAL_DIR / RETRIEVAL_INFO).is_file():
             logger.info("the retrieval model exists: nothing left to do")
         else:
             retrieval_info = train_retrieval(out, retrieval_conf, images)

@@ -15,7 +15,7 @@ from sgloc_colmap.evaluate import pose_errors
 from sgloc_colmap.io import matrix_from_rigid, rigid_from_matrix
 from sgloc_colmap.localization import Frame, Localizer, LocalizerConf, keep_mask, make_conf, refine_icomma, refine_pnp
 from sgloc_colmap.localization.geometry import apply_increment, lift, project
-from sgloc_colmap.localization.localizer import threads
+from sgloc_colmap.threads import limit_threads
 from sgloc_colmap.localization.rendering import render_numpy
 from sgloc_colmap.mapping import SplatMap
 from sgloc_colmap.mapping.splat_map import write_map
@@ -113,7 +113,7 @@ def perturb(cam_from_world: np.ndarray, translation: float, degrees: float, seed
 @pytest.fixture(autouse=True)
 def one_thread():
     """Localizer.localize runs on one thread (its default conf); the building blocks called directly do too."""
-    with threads(1):
+    with limit_threads(1, 1):
         yield
 
 

@@ -12,7 +12,7 @@ import sgloc_colmap.localize_sfm as localize_sfm
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.evaluate import pose_errors
 from sgloc_colmap.io import matrix_from_rigid, parse_poses, read_logs, rigid_from_matrix, write_image, write_pairs
-from sgloc_colmap.localization.localizer import threads
+from sgloc_colmap.threads import limit_threads
 from sgloc_colmap.mapping import SplatMap
 
 from .test_localization import HEIGHT, WIDTH, build_map, query, view_pose
@@ -23,7 +23,7 @@ INTRINSICS = f"PINHOLE {WIDTH} {HEIGHT} 130.0 130.0 {WIDTH / 2} {HEIGHT / 2}"
 
 @pytest.fixture(autouse=True)
 def one_thread():
-    with threads(1):
+    with limit_threads(1, 1):
         yield
 
 

@@ -9,21 +9,20 @@ coarse pose, ``success=False`` and the reason, as hloc falls back to the top ret
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pycolmap
-import torch
 
 from .. import logger
 from ..errors import InputError
 from ..io import as_rigid, matrix_from_rigid, rigid_from_matrix
 from ..mapping import SplatMap
+from ..threads import limit_threads
 from .config import LocalizerConf, make_conf
 from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
@@ -32,24 +31,6 @@ from .pnp import refine_pnp
 from .rendering import psnr, render_numpy
 
 Coarse = Any  # a coarse pose: pycolmap.Rigid3d, [4, 4] array, {"cam_from_world", ...} or a retrieval.Candidate
-
-
-@contextlib.contextmanager
-def threads(num_threads: int | None) -> Iterator[None]:
-    """Run torch and numba with ``num_threads`` threads inside the block (None: unchanged)."""
-    if num_threads is None:
-        yield
-        return
-    import numba
-
-    before = torch.get_num_threads(), numba.get_num_threads()
-    torch.set_num_threads(num_threads)
-    numba.set_num_threads(min(num_threads, numba.config.NUMBA_NUM_THREADS))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before[0])
-        numba.set_num_threads(before[1])
 
 
 def _candidate(item: Coarse, source: str) -> dict[str, Any]:
@@ -183,7 +164,7 @@ class Localizer:
         Raises:
             InputError: the image does not fit its camera, the camera cannot be undistorted, no coarse candidate.
         """
-        with threads(self.conf.num_threads):
+        with limit_threads(self.conf.num_threads, self.conf.num_threads):
             return self._localize(image, camera, coarse)
 
     def _localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None) -> dict:

@@ -24,6 +24,7 @@ from .. import __version__, logger
 from ..errors import InputError
 from ..io import load_reconstruction, registered_images
 from ..segmentation import Segmenter, make_segmenter
+from ..threads import limit_threads
 from .config import PRESETS, make_conf
 from .dataset import check_project, load_views, select_images
 from .splat_map import CLASSIFIER, FORMAT_VERSION, INSTANCES, MAP_JSON, REFERENCE, SPLATS, reference_model, write_map
@@ -112,17 +113,13 @@ def main(
             path = out / entry
             shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(conf.num_threads or threads)
-    try:
+    with limit_threads(conf.num_threads):
         trainer = Trainer(conf, views, reconstruction, out, fingerprint, segmenter)
         if resume:
             trainer.load_checkpoint()
         logger.info(f"Mapping {len(trainer.train_views)} views from {len(trainer.model)} Gaussians, "
                     f"{conf.iterations} iterations on {trainer.device}")
         trainer.train()
-    finally:
-        torch.set_num_threads(threads)
     evaluation = trainer.evaluate()
     ids, confidence, lut, table = trainer.instances()
     info = {

@@ -63,6 +63,28 @@ def write_map(map_dir: Path, params: dict[str, Tensor], instance_ids: Tensor, co
     atomic_write(map_dir / MAP_JSON, json.dumps({"format_version": FORMAT_VERSION, **info}, indent=1))
 
 
+def read_map_info(map_dir: str | Path) -> dict[str, Any]:
+    """``map.json`` of a map directory, checked for this package's format version.
+
+    Raises:
+        InputError: not a (complete) map directory, a corrupt ``map.json``, or a map of another format version.
+    """
+    map_dir = Path(map_dir)
+    info_path = map_dir / MAP_JSON
+    if not info_path.is_file():
+        raise InputError(f"not a map directory (no {MAP_JSON}; an interrupted `sgloc map` leaves none: "
+                         "finish it with --resume)", map_dir)
+    try:
+        info = json.loads(info_path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"corrupt map file: {e}", info_path)
+    version = info.get("format_version") if isinstance(info, dict) else None
+    if version != FORMAT_VERSION:
+        raise InputError(f"map format version {version} is not supported: this sgloc_colmap reads version "
+                         f"{FORMAT_VERSION}; rebuild the map with `sgloc map`", info_path)
+    return info
+
+
 class SplatMap:
     """A loaded semantic splat map: Gaussians, identity classifier, instance table and reference views.
 
@@ -89,18 +111,7 @@ class SplatMap:
             InputError: not a (complete) map directory, or a map of another format version.
         """
         map_dir = Path(map_dir)
-        info_path = map_dir / MAP_JSON
-        if not info_path.is_file():
-            raise InputError(f"not a map directory (no {MAP_JSON}; an interrupted `sgloc map` leaves none: "
-                             "finish it with --resume)", map_dir)
-        try:
-            info = json.loads(info_path.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(f"corrupt map file: {e}", info_path)
-        version = info.get("format_version") if isinstance(info, dict) else None
-        if version != FORMAT_VERSION:
-            raise InputError(f"map format version {version} is not supported: this sgloc_colmap reads version "
-                             f"{FORMAT_VERSION}; rebuild the map with `sgloc map`", info_path)
+        info = read_map_info(map_dir)
         params, ids, confidence = params_from_fields(read_ply(map_dir / SPLATS), map_dir / SPLATS)
         with np.load(map_dir / CLASSIFIER) as data:
             weight, bias, lut = (torch.from_numpy(data[k]) for k in ("weight", "bias", "class_to_instance"))

@@ -15,7 +15,6 @@ from __future__ import annotations
 import copy
 import functools
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any, Protocol
 
 import cv2
@@ -23,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..errors import InputError
+from ..errors import InputError, user_checkpoint
 
 confs: dict[str, dict[str, Any]] = {
     "disk": {"name": "disk"},
@@ -125,11 +124,8 @@ class ClipEncoder:
 
     def __init__(self, conf: dict[str, Any]):
         self.conf = conf
-        checkpoint = conf["checkpoint"]
-        if checkpoint is None:
-            raise InputError('the "clip" instance encoder needs weights: {"name": "clip", "checkpoint": PATH}')
-        if not Path(checkpoint).is_file():
-            raise InputError("CLIP checkpoint not found", checkpoint)
+        checkpoint = user_checkpoint(conf["checkpoint"], "CLIP",
+                                     'the "clip" instance encoder needs weights: {"name": "clip", "checkpoint": PATH}')
         try:
             import open_clip
         except ImportError:

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..errors import InputError
+from ..errors import InputError, user_checkpoint
 
 
 def mlp(dims: list[int]) -> nn.Sequential:
@@ -152,9 +152,7 @@ class DescriptorNetwork(nn.Module):
 
     def load_point_encoder(self, path: str | Path, names: tuple[str, ...]) -> None:
         """Load a :class:`PointCloudEncoder` state dict into the point attributes' encoders."""
-        path = Path(path)
-        if not path.is_file():
-            raise InputError("point-cloud encoder checkpoint not found", path)
+        path = user_checkpoint(path, "point-cloud encoder", "no point-cloud encoder checkpoint given")
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
             for name in names:

@@ -22,6 +22,7 @@ from .. import logger
 from ..errors import InputError
 from ..segmentation import Segmenter, make_segmenter, resolve_segmenter_conf
 from ..submaps import MapViews, Submap, assign_to_cubes, cube_membership, load_submaps
+from ..threads import limit_threads
 from .batching import ATTRIBUTES_3D, POINT_ATTRIBUTES, Augmentation, attributes_2d, batch_2d, batch_3d
 from .config import RetrievalConf, make_retrieval_conf
 from .encoders import InstanceEncoder, make_encoder, resolve_encoder_conf
@@ -142,10 +143,8 @@ def train_retrieval(map_dir: str | Path, conf: RetrievalConf | dict | None = Non
     submaps = load_submaps(map_dir)
     segmenter_full, encoder_full = segmenter_conf(conf, views.info), resolve_encoder_conf(conf.encoder)
     encoder = make_encoder(encoder_full)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(conf.num_threads or threads)
     torch.manual_seed(conf.seed)
-    try:
+    with limit_threads(conf.num_threads):
         sets = describe_views(views, make_segmenter(segmenter_full), encoder, conf)
         described = time.perf_counter()
         centres = np.array([v.center for v in views.views])
@@ -168,8 +167,6 @@ def train_retrieval(map_dir: str | Path, conf: RetrievalConf | dict | None = Non
         descriptors = describe_submaps(network, submaps, conf)
         scores = describe_images(network, [sets[i] for i in usable]) @ descriptors.T
         train_recall = recall_at(np.where(empty, -2.0, scores), membership[usable])
-    finally:
-        torch.set_num_threads(threads)
     index = GlobalIndex([v.name for v in views.views], np.stack([s.global_feature for s in sets]), membership)
     info = {
         "configuration": dataclasses.asdict(conf), "segmenter": segmenter_full, "encoder": encoder_full,

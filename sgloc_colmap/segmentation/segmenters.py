@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any, Protocol
 
 import cv2
@@ -25,7 +24,7 @@ import numpy as np
 from skimage.color import rgb2lab
 from skimage.segmentation import felzenszwalb, slic
 
-from ..errors import InputError
+from ..errors import InputError, user_checkpoint
 from .regions import merge_regions, relabel_sequential
 
 DEFAULT_SEGMENTER = "felzenszwalb"
@@ -120,11 +119,8 @@ class SamSegmenter:
 
     def __init__(self, conf: dict[str, Any]):
         self.conf = conf
-        checkpoint = conf["checkpoint"]
-        if checkpoint is None:
-            raise InputError('the "sam" segmenter needs a checkpoint: {"name": "sam", "checkpoint": PATH}')
-        if not Path(checkpoint).is_file():
-            raise InputError("SAM checkpoint not found", checkpoint)
+        checkpoint = user_checkpoint(conf["checkpoint"], "SAM",
+                                     'the "sam" segmenter needs a checkpoint: {"name": "sam", "checkpoint": PATH}')
         try:
             from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
         except ImportError:

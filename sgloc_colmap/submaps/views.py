@@ -5,10 +5,8 @@ source image folder recorded in ``map.json`` (undistorted and resized as mapping
 from __future__ import annotations
 
 import functools
-import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pycolmap
@@ -16,9 +14,8 @@ import pycolmap
 from .. import logger
 from ..errors import InputError
 from ..io import load_image, load_reconstruction, matrix_from_rigid, registered_images, resize_image
+from ..mapping.splat_map import REFERENCE, read_map_info
 from .sampling import camera_centre
-
-MAP_JSON, REFERENCE = "map.json", "reference"  # the map directory layout of sgloc_colmap.mapping.splat_map
 
 
 @dataclass
@@ -34,17 +31,6 @@ class MapView:
     @property
     def center(self) -> np.ndarray:
         return camera_centre(self.cam_from_world)
-
-
-def read_map_info(map_dir: str | Path) -> dict[str, Any]:
-    """``map.json`` of a map directory (InputError when it is not one)."""
-    path = Path(map_dir) / MAP_JSON
-    if not path.is_file():
-        raise InputError(f"not a map directory (no {MAP_JSON}): build it with `sgloc map`", Path(map_dir))
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"corrupt map file: {e}", path)
 
 
 class MapViews:
