@@ -16,7 +16,7 @@ from sgloc_colmap.mapping.densify import DensityControl, reset_opacities
 from sgloc_colmap.mapping.gaussians import GaussianModel, exponential_lr, init_params, nearest_neighbor_scales
 from sgloc_colmap.mapping.identity import IdentityClassifier, identity_loss, knn_kl_loss, predict
 from sgloc_colmap.mapping.instances import assign_instances, class_to_instance, clean_instances, instance_table
-from sgloc_colmap.mapping.losses import photometric_loss, psnr, ssim
+from sgloc_colmap.mapping.losses import photometric_loss, psnr, sparse_depth_loss, ssim
 from sgloc_colmap.mapping.ply import field_names, params_from_fields, read_ply, write_ply
 
 INRIA_DEGREE3 = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
@@ -225,6 +225,27 @@ def test_losses_and_metrics():
 
 
 # --- identities and instances -------------------------------------------------------------------------------
+
+def test_sparse_depth_loss_samples_at_colmap_pixel_centres_and_has_gradients():
+    h, w = 6, 8
+    K = torch.tensor([[4.0, 0, 4.0], [0, 4.0, 3.0], [0, 0, 1]], dtype=torch.float64)
+    # depth 1 + column index: pixel column j is centred at u = j + 0.5 (COLMAP)
+    depth = (1.0 + torch.arange(w, dtype=torch.float64)).expand(h, w).clone().requires_grad_(True)
+    alpha = torch.ones(h, w, dtype=torch.float64)
+    alpha[:, -1] = 0.0  # transparent last column: its points are skipped
+    u = torch.tensor([2.5, 5.0, 7.5], dtype=torch.float64)  # centre of column 2, between 4 and 5, column 7
+    z = torch.tensor([2.0, 8.0, 3.0], dtype=torch.float64)
+    points = torch.stack([(u - 4.0) / 4.0 * z, torch.zeros(3, dtype=torch.float64), z], dim=1)
+    points[1, 1] = 0.25 * z[1]  # v = 4: still inside
+    behind = torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64)
+    loss = sparse_depth_loss(depth, alpha, torch.cat([points, behind]), K)
+    expected = (abs(3.0 - 2.0) / 2.0 + abs(5.5 - 8.0) / 8.0) / 2  # bilinear: 5.0 is halfway between 5 and 6
+    assert float(loss) == pytest.approx(expected, rel=1e-9)
+    loss.backward()
+    assert depth.grad[:, 2].sum() > 0 and depth.grad[:, 4:6].sum() < 0 and depth.grad[:, 7].abs().sum() == 0
+    assert sparse_depth_loss(depth.detach(), alpha, behind, K) is None
+    assert sparse_depth_loss(depth.detach(), torch.zeros(h, w, dtype=torch.float64), points, K) is None
+
 
 def test_identity_training_separates_two_objects():
     """Two clusters of Gaussians seen in masks as instances 1 and 2: identity CE + 3D KNN KL separate them."""

@@ -21,7 +21,7 @@ from sgloc_colmap.io import rigid_from_matrix, write_image
 from sgloc_colmap.mapping import FORMAT_VERSION, SplatMap, add_arguments, main, make_conf, run_from_args
 from sgloc_colmap.mapping.dataset import load_views, select_images
 from sgloc_colmap.mapping.losses import photometric_loss
-from sgloc_colmap.mapping.trainer import Trainer
+from sgloc_colmap.mapping.trainer import Trainer, observed_points
 from sgloc_colmap.render import rasterize
 from sgloc_colmap.segmentation import make_segmenter
 
@@ -150,7 +150,8 @@ def built_map(project, tmp_path_factory) -> tuple[Path, dict]:
 @pytest.mark.slow
 def test_training_improves_photometry_and_separates_instances(project, gt_masks, tmp_path):
     rec = pycolmap.Reconstruction(project["colmap"])
-    conf = make_conf("cpu", **FAST)
+    # plain 3DGS + identities (the sparse depth term is tested on its own below)
+    conf = make_conf("cpu", **FAST, lambda_depth=0.0)
     views = load_views(rec, project["images"], select_images(rec), None, conf.holdout_every)
     trainer = Trainer(conf, views, rec, tmp_path, {}, segmenter=make_segmenter())
     def photometric() -> float:  # the training loss without its identity terms, over all training views
@@ -171,6 +172,30 @@ def test_training_improves_photometry_and_separates_instances(project, gt_masks,
         labelled = ids_near[ids_near > 0]  # 0: not confident enough, or cleaned away
         assert len(labelled) > 0.5 * len(ids_near) and (labelled == expected).float().mean() > 0.9
     assert {row["id"] for row in table} >= {1, 2}
+
+
+def test_sparse_depth_supervision_puts_the_surface_at_the_colmap_points(project, tmp_path):
+    rec = pycolmap.Reconstruction(project["colmap"])
+    views = load_views(rec, project["images"], select_images(rec), None, 8)
+
+    def depth_error(lambda_depth: float) -> float:
+        """Median relative error of the rendered depth at the observed points of the training views."""
+        conf = make_conf("cpu", **{**FAST, "identity": False}, lambda_depth=lambda_depth)
+        trainer = Trainer(conf, views, rec, tmp_path / str(lambda_depth), {})
+        trainer.train()
+        errors = []
+        for view, points in observed_points(rec, trainer.train_views).items():
+            v = next(v for v in trainer.train_views if v.name == view)
+            cam = points.double() @ torch.as_tensor(v.cam_from_world[:3, :3]).T + torch.as_tensor(v.cam_from_world[:3, 3])
+            uv = cam[:, :2] / cam[:, 2:] * torch.tensor([v.K()[0, 0], v.K()[1, 1]]) + v.K()[:2, 2]
+            col = uv[:, 0].long().clamp(0, v.width - 1)
+            row = uv[:, 1].long().clamp(0, v.height - 1)
+            depth = trainer.render_view(v)["depth"][row, col]
+            errors.append(((depth - cam[:, 2]).abs() / cam[:, 2]).numpy())
+        return float(np.median(np.concatenate(errors)))
+
+    plain, supervised = depth_error(0.0), depth_error(0.5)
+    assert observed_points(rec, views) and supervised < 0.8 * plain
 
 
 def test_map_directory_and_splatmap(built_map, project):

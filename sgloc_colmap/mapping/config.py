@@ -28,6 +28,11 @@ class MappingConf:
     sh_degree: int = 3
     sh_increase_every: float = 1000 / 30_000  # fraction of iterations between SH degree increments
     lambda_dssim: float = 0.2
+    # Sparse depth supervision: the rendered expected depth at the projections of the COLMAP points a view
+    # observes, L1 of the relative error. Without it a few-view map fits the photos with Gaussians in front of
+    # the surfaces (renders' depth 5-15% short on castle_p19 and 7-Scenes), and lifting keypoints with that depth
+    # (the fine stage) inherits the error. 0: off (plain 3DGS).
+    lambda_depth: float = 0.0
     random_background: bool = False
     position_lr_init: float = 1.6e-4  # times the scene extent, as 3DGS
     position_lr_final: float = 1.6e-6
@@ -86,6 +91,8 @@ class MappingConf:
             raise InputError(f"holdout_every must be >= 2, got {self.holdout_every}")
         if self.max_gaussians < 1:
             raise InputError(f"max_gaussians must be >= 1, got {self.max_gaussians}")
+        if self.lambda_depth < 0:
+            raise InputError(f"lambda_depth must be >= 0, got {self.lambda_depth}")
         if self.checkpoint_every < 1:
             raise InputError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
 
@@ -100,7 +107,7 @@ class MappingConf:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The INRIA / Gaussian Grouping defaults at full resolution with the CUDA backend when gsplat is installed.
-    "gpu": {"max_side": 1600},
+    "gpu": {"max_side": 1600, "lambda_depth": 0.1},
     # Tuned for a 2-core CPU: low resolution, a short schedule, a small budget, SH degree 1.
     "cpu": {
         "max_side": 384,
@@ -108,6 +115,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "num_threads": 1,  # torch's small per-iteration ops gain nothing from threads that the renderer needs
         "sh_degree": 1,
         "sh_increase_every": 0.25,
+        "lambda_depth": 0.1,
         "densify_from": 0.05,
         "densify_until": 0.6,
         "densify_every": 100,

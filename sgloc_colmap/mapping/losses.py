@@ -1,4 +1,4 @@
-"""Photometric losses and image metrics: L1 + D-SSIM (3DGS, lambda 0.2), SSIM and PSNR.
+"""Photometric losses and image metrics: L1 + D-SSIM (3DGS, lambda 0.2), SSIM and PSNR; sparse depth loss.
 
 SSIM is the 3DGS reference implementation's (11x11 Gaussian window, sigma 1.5, zero padding, C1 = 0.01^2,
 C2 = 0.03^2) with a hand-written backward pass, as fused-ssim does on GPUs: the window is applied as two 1D
@@ -59,6 +59,35 @@ def photometric_loss(pred: Tensor, target: Tensor, lambda_dssim: float = 0.2) ->
     if lambda_dssim == 0:
         return l1
     return (1.0 - lambda_dssim) * l1 + lambda_dssim * (1.0 - ssim(pred, target))
+
+
+def sparse_depth_loss(depth: Tensor, alpha: Tensor, points_cam: Tensor, K: Tensor) -> Tensor | None:
+    """Mean relative L1 error of a rendered depth map at the projections of known points.
+
+    Pixel convention: COLMAP (pixel (0, 0) is centred at (0.5, 0.5)), so ``u / W * 2 - 1`` is grid_sample's
+    coordinate with ``align_corners=False``.
+
+    Args:
+        depth: [H, W] rendered expected depth; alpha: [H, W] its opacity (points where the render is mostly
+            transparent are skipped: their expected depth is not a surface yet).
+        points_cam: [P, 3] known points in the camera frame; K: [3, 3] pinhole intrinsics.
+    Returns:
+        The scalar loss, or None when no point projects into an opaque part of the image.
+    """
+    h, w = depth.shape
+    z = points_cam[:, 2]
+    uv = points_cam[:, :2] / z.clamp(min=1e-6)[:, None] * torch.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
+    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] <= w) & (uv[:, 1] >= 0) & (uv[:, 1] <= h)
+    if not bool(inside.any()):
+        return None
+    uv, z = uv[inside], z[inside]
+    grid = torch.stack([uv[:, 0] / w * 2 - 1, uv[:, 1] / h * 2 - 1], dim=-1).view(1, 1, -1, 2).to(depth)
+    maps = torch.stack([depth, alpha])[None]
+    sampled = F.grid_sample(maps, grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0]
+    opaque = sampled[1].detach() > 0.5
+    if not bool(opaque.any()):
+        return None
+    return ((sampled[0][opaque] - z[opaque]).abs() / z[opaque]).mean()
 
 
 def psnr(pred: Tensor, target: Tensor) -> float:

@@ -32,12 +32,24 @@ from .densify import DensityControl, reset_opacities
 from .gaussians import GaussianModel, init_params, scene_extent, sh_to_rgb0
 from .identity import IdentityClassifier, identity_loss, knn_kl_loss
 from .instances import assign_instances, class_to_instance, clean_instances, instance_table
-from .losses import photometric_loss, psnr, ssim
+from .losses import photometric_loss, psnr, sparse_depth_loss, ssim
 from .masks import build_instance_masks, load_masks, save_masks
 from .rendering import frustum_cull, render
 
 CHECKPOINT = "checkpoints/last.pt"
 RUN_ONLY_FIELDS = ("checkpoint_every", "eval_every", "log_every")  # may change between a run and its resume
+
+
+def observed_points(reconstruction: pycolmap.Reconstruction, views: list[View]) -> dict[str, torch.Tensor]:
+    """[P, 3] float32 world positions of the 3D points each view observes, by view name (views without any are
+    left out)."""
+    out = {}
+    for view in views:
+        image = reconstruction.images[view.image_id]
+        ids = [p.point3D_id for p in image.points2D if p.has_point3D()]
+        if ids:
+            out[view.name] = torch.tensor(np.array([reconstruction.points3D[i].xyz for i in ids]), dtype=torch.float32)
+    return out
 
 
 def resolve_device(name: str) -> torch.device:
@@ -75,6 +87,7 @@ class Trainer:
         params = init_params(xyz, rgb, conf, torch.Generator().manual_seed(conf.seed))
         self.model = GaussianModel({k: v.to(self.device) for k, v in params.items()}, conf, scene_extent(centres))
         self.density = DensityControl(len(self.model), self.device)
+        self.observed = observed_points(reconstruction, self.train_views) if conf.lambda_depth > 0 else {}
         self.classifier: IdentityClassifier | None = None
         self.classifier_optimizer: torch.optim.Optimizer | None = None
         self.masks: dict[str, torch.Tensor] | None = None
@@ -156,6 +169,12 @@ class Trainer:
         out["meta"]["means2d"].retain_grad()
         target = view.rgb().to(self.device)
         loss = photometric_loss(out["rgb"], target, c.lambda_dssim)
+        points = self.observed.get(view.name)
+        if points is not None:
+            points_cam = points.to(self.device) @ viewmat[:3, :3].T.to(self.device) + viewmat[:3, 3].to(self.device)
+            depth_loss = sparse_depth_loss(out["depth"], out["alpha"], points_cam, K.to(self.device))
+            if depth_loss is not None:
+                loss = loss + c.lambda_depth * depth_loss
         if with_identity:
             labels = self.masks[view.name].to(self.device, torch.int64)
             loss = loss + c.lambda_identity * identity_loss(out["identity"], labels, self.classifier)
