@@ -24,7 +24,8 @@ from sgloc_colmap.retrieval import (
 from sgloc_colmap.retrieval.batching import ATTRIBUTES_3D, attributes_2d
 from sgloc_colmap.retrieval.instances2d import select_segments
 from sgloc_colmap.retrieval.storage import RETRIEVAL_DIR
-from sgloc_colmap.submaps import Submap, SubmapInstance, build_submaps, load_submaps
+from sgloc_colmap.retrieval.train import training_targets
+from sgloc_colmap.submaps import MapView, Submap, SubmapInstance, build_submaps, load_submaps
 
 from .test_submaps import FOCAL, HEIGHT, WIDTH, camera_pose, corridor, make_map, splat_image
 
@@ -139,6 +140,24 @@ def test_info_nce_symmetric_and_correct() -> None:
                           symmetric_info_nce(z2d, z3d[:2], targets))
 
 
+def test_training_targets() -> None:
+    camera = pycolmap.Camera(model="PINHOLE", width=WIDTH, height=HEIGHT, params=[FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2])
+    submaps = [Submap(i, "x", camera_pose(x, np.radians(yaw)), 1.0, 2.0)
+               for i, (x, yaw) in enumerate([(0.0, 0), (0.1, 60), (0.2, 180), (0.4, 0), (3.0, 0)])]
+    views = [MapView("v", camera, camera_pose(x, np.radians(yaw)), False)
+             for x, yaw in [(0.04, 50), (0.33, 10), (0.33, 170), (9.0, 0)]]
+    targets, membership, alike = training_targets(views, submaps, 90.0)
+    # The nearest heading among the cubes holding the centre; on equal headings (0 and 0.4 both face 0) the nearest.
+    np.testing.assert_array_equal(targets, [1, 3, 2, -1])
+    np.testing.assert_array_equal(membership, [[1, 1, 1, 1, 0]] * 3 + [[0] * 5])
+    # Not negatives: in the cube and within 90 degrees of heading; opposite-facing submaps stay negatives.
+    np.testing.assert_array_equal(alike, [[1, 1, 0, 1, 0], [1, 1, 0, 1, 0], [0, 0, 1, 0, 0], [0] * 5])
+    # Sampled by position only: the nearest centre, and every submap whose cube holds the centre is ignored.
+    targets, membership, alike = training_targets(views, submaps, None)
+    np.testing.assert_array_equal(targets, [0, 3, 3, -1])
+    np.testing.assert_array_equal(alike, membership)
+
+
 def test_extract_instances_attributes() -> None:
     image = np.full((40, 60, 3), 0.5, np.float32)
     image[10:20, 0:20] = (1.0, 0.0, 0.0)  # 200 px
@@ -165,7 +184,7 @@ def trained_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The corridor of tests/test_submaps.py, 33 views, 9 submaps, trained with the colour encoder."""
     map_dir = make_map(tmp_path_factory.mktemp("retrieval"), np.linspace(-4.0, 4.0, 33))
     build_submaps(map_dir, {"interval": 1.0, "side": 3.0, "max_points": 32})
-    info = train_retrieval(map_dir, {"encoder": "color", "epochs": 30, "min_steps": 0, "batch_size": 64, "lr": 3e-4,
+    info = train_retrieval(map_dir, {"encoder": "color", "epochs": 60, "min_steps": 0, "batch_size": 64, "lr": 3e-4,
                                      "instance_dropout": 0.1, "dim": DIM, "hidden": 64, "num_points": 16})
     assert info["training"]["num_pairs"] == 33 and info["num_submaps"] == 9
     assert info["training"]["epoch_losses"][-1] < 0.5 * info["training"]["epoch_losses"][0]

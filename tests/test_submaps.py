@@ -21,9 +21,11 @@ from sgloc_colmap.io import rigid_from_matrix, write_image
 from sgloc_colmap.mapping.gaussians import rgb_to_sh
 from sgloc_colmap.mapping.splat_map import write_map
 from sgloc_colmap.submaps import (
-    SubmapConf, add_arguments, assign_to_cubes, build_submaps, camera_extent, cube_membership, load_submaps,
-    make_submap_conf, run_from_args, sample_positions,
+    SubmapConf, add_arguments, alike_membership, assign_to_cubes, assign_to_submaps, build_submaps, camera_extent,
+    cube_membership, heading_angles, load_submaps, make_submap_conf, run_from_args, sample_poses, sample_positions,
+    viewing_direction,
 )
+from sgloc_colmap.submaps.build import in_view
 from sgloc_colmap.submaps.storage import SUBMAPS_DIR, SUBMAPS_JSON
 
 WIDTH, HEIGHT, FOCAL = 96, 72, 80.0
@@ -142,8 +144,96 @@ def test_cube_membership_and_ties() -> None:
     np.testing.assert_array_equal(assign_to_cubes(np.array([[0.55, 0, 0]]), centres, 1.2), [1])
 
 
+def headings(yaws_degrees: list[float]) -> np.ndarray:
+    """[N, 3] viewing directions of :func:`camera_pose` cameras turned by these yaws."""
+    return np.array([viewing_direction(camera_pose(0.0, np.radians(yaw))) for yaw in yaws_degrees])
+
+
+def test_heading_sampling() -> None:
+    directions = headings([0, 30, 90, 180, 200, 70])
+    np.testing.assert_allclose(heading_angles(directions[:1], directions), [[0, 30, 90, 180, 160, 70]], atol=1e-6)
+    centres = np.zeros((6, 3))
+    # At one place: 30 is within 60 degrees of 0, 200 of 180, 70 of 90; 90 and 180 are new headings.
+    np.testing.assert_array_equal(sample_poses(centres, directions, 0.5, 60.0), [0, 2, 3])
+    np.testing.assert_array_equal(sample_poses(centres, directions, 0.5, None), [0])
+    # Far enough apart, a pose is kept whatever its heading.
+    centres[1] = [0.6, 0.0, 0.0]
+    np.testing.assert_array_equal(sample_poses(centres, directions, 0.5, 60.0), [0, 1, 2, 3])
+    # A random walk: every pose has a kept one both within the interval and within the heading interval.
+    rng = np.random.default_rng(2)
+    centres = np.cumsum(rng.normal(0, 0.1, (200, 3)), axis=0)
+    directions = headings(list(np.cumsum(rng.normal(0, 15, 200))))
+    kept = sample_poses(centres, directions, 0.5, 45.0)
+    near = np.linalg.norm(centres[:, None] - centres[kept][None], axis=-1) < 0.5
+    assert np.all((near & (heading_angles(directions, directions[kept]) < 45.0)).any(axis=1))
+    assert len(kept) > len(sample_positions(centres, 0.5))
+
+
+def test_assign_to_submaps_and_alike() -> None:
+    submap_centres = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [5.0, 0, 0]])
+    submap_directions = headings([0, 90, 180, 0])
+    points = np.array([[0.0, 0, 0], [0.15, 0, 0], [0.2, 0, 0], [9.0, 0, 0]])
+    directions = headings([80, 170, 0, 0])
+    # Nearest heading among the cubes that hold the centre (the cube at x = 5 is not one of them); -1 in none.
+    np.testing.assert_array_equal(assign_to_submaps(points, directions, submap_centres, submap_directions, 1.0),
+                                  [1, 2, 0, -1])
+    # Equal headings: the nearest centre wins.
+    twins = np.array([[0.0, 0, 0], [0.3, 0, 0]])
+    np.testing.assert_array_equal(assign_to_submaps(np.array([[0.2, 0, 0]]), headings([10]), twins,
+                                                    headings([0, 0]), 1.0), [1])
+    alike = alike_membership(points, directions, submap_centres, submap_directions, 1.0, 90.0)
+    np.testing.assert_array_equal(alike, [[1, 1, 0, 0], [0, 1, 1, 0], [1, 1, 0, 0], [0, 0, 0, 0]])
+    np.testing.assert_array_equal(alike_membership(points, directions, submap_centres, submap_directions, 1.0, None),
+                                  cube_membership(points, submap_centres, 1.0))
+
+
+def test_frustum_filter(corridor_map: Path) -> None:
+    camera = pycolmap.Camera(model="PINHOLE", width=WIDTH, height=HEIGHT,
+                             params=[FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2])
+    pose = camera_pose(0.0)
+    points = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.7, 1.0, 0.0], [0.0, 1.0, 0.5]])  # ahead, behind, side
+    seen, cam = in_view(points, pose, camera)
+    np.testing.assert_array_equal(seen, [True, False, False, False])
+    np.testing.assert_allclose(cam[0], [0.0, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_array_equal(in_view(points, pose, camera, margin=0.5)[0], [True, False, True, True])
+    conf = {"interval": 1.0, "side": 2.0, "context": 3.0, "max_points": 5000, "frustum_margin": 0.0,
+            "min_visible_fraction": 0.2}
+    filtered = build_submaps(corridor_map, conf)
+    unfiltered = build_submaps(corridor_map, {**conf, "frustum_margin": None})
+    xyz, _, ids = corridor(np.random.default_rng(0))
+    for a, b in zip(filtered, unfiltered):
+        assert {i.instance_id for i in a.instances} <= {i.instance_id for i in b.instances}
+        view = camera_pose(a.center[0])
+        for inst in a.instances:
+            assert in_view(inst.points.astype(np.float64), view, camera)[0].all()  # only the Gaussians it sees
+            rows = cube_membership(xyz, a.center[None], 3.0)[:, 0] & (ids == inst.instance_id)
+            assert inst.num_gaussians >= 0.2 * rows.sum()
+    # The camera at x = -4 sees all of box 1 (x -4.5..-4.15), 23 % of box 2 (x -3.5..-2.9) and of the wall in the
+    # context cube: with a 30 % minimum, only box 1 stays.
+    assert {i.instance_id for i in filtered[0].instances} == {1, 2, 11}
+    assert [i.instance_id for i in build_submaps(corridor_map, {**conf, "min_visible_fraction": 0.3})[0].instances] \
+        == [1]
+    red = next(i for i in filtered[0].instances if i.instance_id == 1)
+    assert red.num_gaussians == 900 and len(next(i for i in filtered[0].instances if i.instance_id == 2).points) \
+        == 210
+
+
+def test_heading_aware_submaps(tmp_path: Path) -> None:
+    # Two views per place, facing the boxes (+y) and facing away (-y): a submap each, unless sampled by position.
+    map_dir = make_map(tmp_path, np.repeat([-1.0, 0.0, 1.0], 2), yaws=np.tile([0.0, np.pi], 3))
+    assert len(build_submaps(map_dir, {"interval": 0.9, "heading_interval": None})) == 3
+    submaps = build_submaps(map_dir, {"interval": 0.9})
+    assert len(submaps) == 6
+    for submap in submaps:
+        facing = submap.direction[1] > 0.99
+        assert facing or submap.direction[1] < -0.99
+        assert bool(submap.instances) == facing  # facing away, the camera sees no instance
+    assert json.loads((map_dir / SUBMAPS_DIR / SUBMAPS_JSON).read_text())["configuration"]["heading_interval"] == 60.0
+
+
 def test_build_submaps_instances(corridor_map: Path) -> None:
-    submaps = build_submaps(corridor_map, {"interval": 1.0, "side": 2.0, "context": 3.0, "max_points": 32})
+    submaps = build_submaps(corridor_map, {"interval": 1.0, "side": 2.0, "context": 3.0, "max_points": 32,
+                                           "frustum_margin": None})
     centres = np.array([s.center for s in submaps])
     np.testing.assert_allclose(centres[:, 0], np.arange(-4.0, 4.5, 1.0), atol=1e-9)  # every other view (0.5 m)
     assert all(s.side == 2.0 and s.context == 3.0 for s in submaps)
@@ -205,6 +295,12 @@ def test_cli(corridor_map: Path) -> None:
     submaps = run_from_args(parser.parse_args([str(corridor_map), "--interval", "4", "--side", "8.5",
                                                "--context", "9"]))
     assert len(submaps) == 3 and submaps[1].side == 8.5 and submaps[1].context == 9.0
+    run_from_args(parser.parse_args([str(corridor_map), "--heading-interval", "-1", "--frustum-margin", "-1"]))
+    configuration = json.loads((corridor_map / SUBMAPS_DIR / SUBMAPS_JSON).read_text())["configuration"]
+    assert configuration["heading_interval"] is None and configuration["frustum_margin"] is None
+    run_from_args(parser.parse_args([str(corridor_map), "--heading-interval", "45", "--frustum-margin", "0.5"]))
+    configuration = json.loads((corridor_map / SUBMAPS_DIR / SUBMAPS_JSON).read_text())["configuration"]
+    assert configuration["heading_interval"] == 45.0 and configuration["frustum_margin"] == 0.5
 
 
 def test_bad_input(tmp_path: Path, corridor_map: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -216,6 +312,10 @@ def test_bad_input(tmp_path: Path, corridor_map: Path, caplog: pytest.LogCapture
         make_submap_conf({"spacing": 1.0})
     with pytest.raises(InputError, match="interval must be > 0"):
         make_submap_conf(interval=-1.0)
+    with pytest.raises(InputError, match="heading_interval must be in"):
+        make_submap_conf(heading_interval=0.0)
+    with pytest.raises(InputError, match="min_visible_fraction"):
+        make_submap_conf(min_visible_fraction=1.5)
     # A map without instances: empty submaps, said clearly.
     bare = make_map(tmp_path / "bare", np.array([-1.0, 0.0, 1.0]), with_instances=False)
     submaps = build_submaps(bare, {"interval": 0.9})

@@ -27,7 +27,8 @@ class RetrievalConf:
     layers: int = 2
     # Training (symmetric InfoNCE)
     epochs: int = 24
-    min_steps: int = 200  # small maps train for more epochs, so that they get at least this many updates
+    min_steps: int = 400  # small maps train for more epochs, so that they get at least this many updates (200
+    # leaves the demo map underfit, some seeds far from converged)
     batch_size: int = 32
     lr: float = 1e-4  # the paper's 1e-3 (and 3e-4) collapse every descriptor to one on maps of ~100 views
     tau: float = 0.1

@@ -1,5 +1,5 @@
-"""Training of the descriptor network on a map's own views: each view against the submap whose cube holds its
-camera centre (nearest centre on ties), with symmetric InfoNCE; then the submap index.
+"""Training of the descriptor network on a map's own views: each view against its submap (see
+:func:`training_targets`), with symmetric InfoNCE; then the submap index.
 
 Each batch pairs up to ``batch_size`` views (an epoch is split into batches of near-equal size) with their
 positive submaps, topped up with random other submaps to ``batch_size`` submaps. Adam with a cosine decay of the
@@ -21,7 +21,10 @@ from tqdm import tqdm
 from .. import logger
 from ..errors import InputError
 from ..segmentation import Segmenter, make_segmenter, resolve_segmenter_conf
-from ..submaps import MapViews, Submap, assign_to_cubes, cube_membership, load_submaps
+from ..submaps import (
+    MapView, MapViews, Submap, alike_membership, assign_to_cubes, assign_to_submaps, cube_membership, load_submaps,
+    read_submaps_info, viewing_direction,
+)
 from ..threads import limit_threads
 from .batching import ATTRIBUTES_3D, POINT_ATTRIBUTES, Augmentation, attributes_2d, batch_2d, batch_3d
 from .config import RetrievalConf, make_retrieval_conf
@@ -76,12 +79,38 @@ def describe_images(network: DescriptorNetwork, sets: list[Instances2D], chunk: 
     return np.concatenate(out) if out else np.zeros((0, network.dim), np.float32)
 
 
+def training_targets(views: list[MapView], submaps: list[Submap],
+                     heading_interval: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positive submap of each view, and which submaps are correct for it or only not wrong.
+
+    A view's positive is, among the submaps whose cube holds its camera centre, the one with the nearest viewing
+    direction (nearest centre on ties); with ``heading_interval`` None (submaps sampled by position only) the
+    nearest centre. The other submaps whose cube holds the centre and whose heading is within
+    ``heading_interval`` see about what the view sees: not negatives (opposite-facing ones stay negatives).
+
+    Returns:
+        (targets [N] int64, -1 for none; membership [N, S] bool, cubes holding the centre (the correct submaps);
+        alike [N, S] bool, the submaps not to use as negatives).
+    """
+    centres = np.array([v.center for v in views]).reshape(-1, 3)
+    directions = np.array([viewing_direction(v.cam_from_world) for v in views]).reshape(-1, 3)
+    submap_centres = np.array([s.center for s in submaps]).reshape(-1, 3)
+    submap_directions = np.array([s.direction for s in submaps]).reshape(-1, 3)
+    side = submaps[0].side if submaps else 0.0
+    membership = cube_membership(centres, submap_centres, side)
+    if heading_interval is None:
+        return assign_to_cubes(centres, submap_centres, side), membership, membership
+    return (assign_to_submaps(centres, directions, submap_centres, submap_directions, side), membership,
+            alike_membership(centres, directions, submap_centres, submap_directions, side, heading_interval))
+
+
 def fit(network: DescriptorNetwork, sets: list[Instances2D], submaps: list[Submap], targets: np.ndarray,
         membership: np.ndarray, conf: RetrievalConf) -> list[float]:
     """Train ``network`` in place on (2D set i, submap targets[i]) pairs; returns the mean loss of each epoch.
 
     Args:
-        targets: [N] positive submap index per set; membership: [N, S] bool, cubes holding each set's camera.
+        targets: [N] positive submap index per set; membership: [N, S] bool, the submaps that are not negatives of
+            each set (with ``conf.ignore_overlaps``; see :func:`training_targets`).
     """
     rng = np.random.default_rng(conf.seed)
     augment = Augmentation(conf.instance_dropout, conf.color_jitter, rng)
@@ -143,15 +172,11 @@ def train_retrieval(map_dir: str | Path, conf: RetrievalConf | dict | None = Non
     submaps = load_submaps(map_dir)
     segmenter_full, encoder_full = segmenter_conf(conf, views.info), resolve_encoder_conf(conf.encoder)
     encoder = make_encoder(encoder_full)
-    torch.manual_seed(conf.seed)
     with limit_threads(conf.num_threads):
         sets = describe_views(views, make_segmenter(segmenter_full), encoder, conf)
         described = time.perf_counter()
-        centres = np.array([v.center for v in views.views])
-        submap_centres = np.array([s.center for s in submaps])
-        side = submaps[0].side if submaps else 0.0
-        membership = cube_membership(centres, submap_centres, side)
-        targets = assign_to_cubes(centres, submap_centres, side)
+        heading_interval = read_submaps_info(map_dir).get("configuration", {}).get("heading_interval")
+        targets, membership, alike = training_targets(views.views, submaps, heading_interval)
         empty = np.array([not s.instances for s in submaps], bool)
         usable = np.flatnonzero((targets >= 0) & np.array([len(s) > 0 for s in sets]) & ~empty[np.maximum(targets, 0)])
         if len(usable) == 0:
@@ -161,8 +186,9 @@ def train_retrieval(map_dir: str | Path, conf: RetrievalConf | dict | None = Non
             logger.warning(f"{len(sets) - len(usable)} of {len(sets)} mapping views are left out of retrieval "
                            "training (no 2D instance, or their submap has no instance)")
         arguments = network_arguments(conf, encoder.dim)
+        torch.manual_seed(conf.seed)  # here: describing the views draws from torch's generator too
         network = DescriptorNetwork(**arguments)
-        losses = fit(network, [sets[i] for i in usable], submaps, targets[usable], membership[usable], conf)
+        losses = fit(network, [sets[i] for i in usable], submaps, targets[usable], alike[usable], conf)
         trained = time.perf_counter()
         descriptors = describe_submaps(network, submaps, conf)
         scores = describe_images(network, [sets[i] for i in usable]) @ descriptors.T

@@ -7,13 +7,17 @@ the mapping views (poses, cameras, pixels) of a map directory.
 
 from .build import add_arguments, build_submaps, main, run_from_args
 from .config import SubmapConf, make_submap_conf
-from .sampling import assign_to_cubes, camera_centre, camera_extent, cube_membership, sample_positions
+from .sampling import (
+    alike_membership, assign_to_cubes, assign_to_submaps, camera_centre, camera_extent, cube_membership,
+    heading_angles, sample_poses, sample_positions, viewing_direction,
+)
 from .storage import FORMAT_VERSION, load_submaps, read_submaps_info, write_submaps
 from .submap import Submap, SubmapInstance
 from .views import MapView, MapViews, read_map_info
 
 __all__ = [
     "FORMAT_VERSION", "MapView", "MapViews", "Submap", "SubmapConf", "SubmapInstance", "add_arguments",
-    "assign_to_cubes", "build_submaps", "camera_centre", "camera_extent", "cube_membership", "load_submaps", "main",
-    "make_submap_conf", "read_map_info", "read_submaps_info", "run_from_args", "sample_positions", "write_submaps",
+    "alike_membership", "assign_to_cubes", "assign_to_submaps", "build_submaps", "camera_centre", "camera_extent",
+    "cube_membership", "heading_angles", "load_submaps", "main", "make_submap_conf", "read_map_info",
+    "read_submaps_info", "run_from_args", "sample_poses", "sample_positions", "viewing_direction", "write_submaps",
 ]

@@ -1,11 +1,14 @@
 """``sgloc submaps``: cut a map into submaps, cubes centred on mapping poses sampled at a fixed interval.
 
-    sgloc submaps MAP_DIR [--interval M] [--side M] [--context M] [--max-points N]
+    sgloc submaps MAP_DIR [--interval M] [--heading-interval DEG] [--side M] [--context M] [--max-points N]
+                          [--frustum-margin F]
 
-Every mapping view (training and held-out) is a candidate centre; sampled in name order, kept centres are at
-least ``interval`` apart. A submap's region is the cube of side ``side`` on its centre (a pose there belongs to
-it); it keeps the instances with Gaussians inside the larger context cube of side ``context`` on the same
-centre (see :class:`.submap.SubmapInstance`). Writes ``MAP_DIR/submaps/`` (see :mod:`.storage`).
+Every mapping view (training and held-out) is a candidate centre; sampled in name order, a view is kept unless
+a kept one is both within ``interval`` metres and within ``heading_interval`` degrees of viewing direction (so one
+place gets a submap per way it was looked at). A submap's region is the cube of side ``side`` on its centre (a
+pose there belongs to it); it keeps the instances with Gaussians inside the larger context cube of side
+``context`` on the same centre that its camera sees (see :class:`.submap.SubmapInstance`). Writes
+``MAP_DIR/submaps/`` (see :mod:`.storage`).
 """
 
 from __future__ import annotations
@@ -16,12 +19,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 
 from .. import logger
 from ..errors import InputError
 from ..io import intrinsics_matrix
 from .config import SubmapConf, make_submap_conf
-from .sampling import camera_centre, camera_extent, cube_membership, sample_positions
+from .sampling import camera_extent, cube_membership, sample_poses, viewing_direction
 from .storage import load_submaps, write_submaps
 from .submap import Submap, SubmapInstance
 from .views import MapView, MapViews
@@ -36,6 +40,23 @@ def map_gaussians(map_dir: Path) -> dict[str, np.ndarray]:
             "opacities": splat_map.splats.opacities.numpy(), "ids": splat_map.instance_ids.numpy()}
 
 
+def in_view(points: np.ndarray, cam_from_world: np.ndarray, camera: pycolmap.Camera,
+            margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Which world points [N, 3] a pinhole camera sees: in front of it and projecting inside its image enlarged
+    by ``margin`` times its width and height on each side (no occlusion test).
+
+    Returns:
+        ([N] bool, [N, 3] the points in the camera frame).
+    """
+    cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    front = cam[:, 2] > 1e-6
+    uv = cam @ intrinsics_matrix(camera).T
+    u, v = uv[:, 0] / np.where(front, uv[:, 2], 1.0), uv[:, 1] / np.where(front, uv[:, 2], 1.0)
+    du, dv = margin * camera.width, margin * camera.height
+    seen = front & (u >= -du) & (u <= camera.width + du) & (v >= -dv) & (v <= camera.height + dv)
+    return seen, cam
+
+
 def median_view_depth(views: list[MapView], means: np.ndarray, max_points: int = 20_000) -> float | None:
     """Median over ``views`` of the median depth of the points [N, 3] each one sees (in its image, in front);
     None when no view sees any. A fixed random subset of at most ``max_points`` points is used."""
@@ -43,30 +64,33 @@ def median_view_depth(views: list[MapView], means: np.ndarray, max_points: int =
         means = means[np.random.default_rng(0).choice(len(means), max_points, replace=False)]
     depths = []
     for view in views:
-        cam = means @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
-        cam = cam[cam[:, 2] > 1e-6]
-        uv = cam @ intrinsics_matrix(view.camera).T
-        u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
-        seen = (u >= 0) & (u <= view.camera.width) & (v >= 0) & (v <= view.camera.height)
+        seen, cam = in_view(means, view.cam_from_world, view.camera)
         if seen.any():
             depths.append(np.median(cam[seen, 2]))
     return float(np.median(depths)) if depths else None
 
 
-def submap_instances(cam_from_world: np.ndarray, context: float, gaussians: dict[str, np.ndarray],
-                     conf: SubmapConf, rng: np.random.Generator) -> list[SubmapInstance]:
-    """The instances of ``gaussians`` (already filtered to labelled, opaque ones) inside one context cube."""
-    inside = cube_membership(gaussians["means"], camera_centre(cam_from_world)[None], context)[:, 0]
+def submap_instances(view: MapView, context: float, gaussians: dict[str, np.ndarray], conf: SubmapConf,
+                     rng: np.random.Generator) -> list[SubmapInstance]:
+    """The instances of ``gaussians`` (already filtered to labelled, opaque ones) inside the context cube of a
+    sampled view; with ``conf.frustum_margin`` set, only those it sees, described by their Gaussians it sees."""
+    inside = cube_membership(gaussians["means"], view.center[None], context)[:, 0]
     ids, means, rgb = gaussians["ids"][inside], gaussians["means"][inside], gaussians["rgb"][inside]
+    seen = np.ones(len(ids), bool)
+    if conf.frustum_margin is not None:
+        seen = in_view(means, view.cam_from_world, view.camera, conf.frustum_margin)[0]
     instances = []
     for instance in np.unique(ids):
         rows = np.flatnonzero(ids == instance)
-        if len(rows) < conf.min_instance_gaussians:
+        visible = rows[seen[rows]]
+        if len(visible) < max(conf.min_instance_gaussians, conf.min_visible_fraction * len(rows)):
             continue
-        pick = np.sort(rng.choice(rows, conf.max_points, replace=False)) if len(rows) > conf.max_points else rows
-        centroid = cam_from_world[:3, :3] @ means[rows].mean(0) + cam_from_world[:3, 3]
+        pick = np.sort(rng.choice(visible, conf.max_points, replace=False)) if len(visible) > conf.max_points \
+            else visible
+        centroid = view.cam_from_world[:3, :3] @ means[visible].mean(0) + view.cam_from_world[:3, 3]
         instances.append(SubmapInstance(int(instance), means[pick].astype(np.float32), rgb[pick].astype(np.float32),
-                                        rgb[rows].mean(0).astype(np.float32), len(rows), centroid.astype(np.float32)))
+                                        rgb[visible].mean(0).astype(np.float32), len(visible),
+                                        centroid.astype(np.float32)))
     return instances
 
 
@@ -97,13 +121,13 @@ def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) ->
     if not keep.any():
         logger.warning(f"{map_dir}: the map has no Gaussians with an instance: every submap is empty and semantic "
                        "retrieval will fall back to global descriptors")
-    sampled = [views[i] for i in sample_positions(centres, interval)]
+    directions = np.array([viewing_direction(v.cam_from_world) for v in views])
+    sampled = [views[i] for i in sample_poses(centres, directions, interval, conf.heading_interval)]
     depth = median_view_depth(sampled, gaussians["means"])
     context = conf.context or max(side, conf.context_depths * depth if depth else side)
     submaps = []
     for k, view in enumerate(sampled):
-        instances = submap_instances(view.cam_from_world, context, gaussians, conf,
-                                     np.random.default_rng([conf.seed, k]))
+        instances = submap_instances(view, context, gaussians, conf, np.random.default_rng([conf.seed, k]))
         submaps.append(Submap(k, view.name, view.cam_from_world, side, context, instances))
     empty = [s.id for s in submaps if not s.instances]
     if empty and keep.any():
@@ -120,11 +144,16 @@ def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) ->
 
 
 def main(map_dir: str | Path, interval: float | None = None, side: float | None = None,
-         context: float | None = None, max_points: int | None = None,
-         conf: SubmapConf | dict | None = None) -> list[Submap]:
-    """``sgloc submaps``: :func:`build_submaps` with the CLI's overrides applied to ``conf``."""
-    return build_submaps(map_dir, make_submap_conf(conf, interval=interval, side=side, context=context,
-                                                   max_points=max_points))
+         context: float | None = None, max_points: int | None = None, heading_interval: float | None = None,
+         frustum_margin: float | None = None, conf: SubmapConf | dict | None = None) -> list[Submap]:
+    """``sgloc submaps``: :func:`build_submaps` with the CLI's overrides applied to ``conf``; a negative
+    ``heading_interval`` / ``frustum_margin`` turns heading sampling / the frustum filter off (sets None)."""
+    conf = make_submap_conf(conf, interval=interval, side=side, context=context, max_points=max_points)
+    for name, value in (("heading_interval", heading_interval), ("frustum_margin", frustum_margin)):
+        if value is not None:  # None means "not given" here, so a negative value stands for None
+            conf = dataclasses.replace(conf, **{name: value if value >= 0 else None})
+    conf.validate()
+    return build_submaps(map_dir, conf)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -136,10 +165,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="context cube side in metres, where instances are gathered "
                         "(default: 2 x median view depth)")
     parser.add_argument("--max-points", type=int, default=None, help="points kept per instance point cloud")
+    parser.add_argument("--heading-interval", type=float, default=None,
+                        help="degrees between the viewing directions of submaps at one place (default: "
+                        f"{SubmapConf.heading_interval}; -1: sample by position only)")
+    parser.add_argument("--frustum-margin", type=float, default=None,
+                        help="keep the instances a submap's camera sees in its image enlarged by this fraction on "
+                        f"each side (default: {SubmapConf.frustum_margin}; -1: all instances of the context cube)")
 
 
 def run_from_args(args: argparse.Namespace) -> list[Submap]:
-    return main(args.map_dir, args.interval, args.side, args.context, args.max_points)
+    return main(args.map_dir, args.interval, args.side, args.context, args.max_points, args.heading_interval,
+                args.frustum_margin)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,12 @@ class SubmapConf:
     # so a region cube small enough to tell places apart holds almost none of it.
     context: float | None = None  # context cube side in metres (None: context_depths * median view depth)
     context_depths: float = 2.0  # the view depth is the median depth of the Gaussians each sampled camera sees
+    # A query at a place sees what its heading shows: poses are also sampled by viewing direction, so that one place
+    # gets a submap per way it was looked at (None: by position only).
+    heading_interval: float | None = 60.0  # degrees between the viewing directions of submaps at one place
+    # A submap keeps the instances its camera sees, as the query's 2D side does (None: all in the context cube):
+    frustum_margin: float | None = 0.25  # the image enlarged by this fraction of its size on each side
+    min_visible_fraction: float = 0.1  # of an instance's Gaussians in the context cube, in front and in that image
     min_opacity: float = 0.1  # fainter Gaussians are ignored (floaters)
     min_instance_gaussians: int = 5  # an instance needs this many Gaussians inside a cube to belong to it
     max_points: int = 128  # points per instance point cloud (random subsample of its Gaussians in the cube)
@@ -32,6 +38,12 @@ class SubmapConf:
                 raise InputError(f"submap {name} must be > 0 metres, got {value}")
         if not (self.interval_divisions > 0 and self.side_intervals > 0 and self.context_depths > 0):
             raise InputError("interval_divisions, side_intervals and context_depths must be > 0")
+        if self.heading_interval is not None and not 0 < self.heading_interval <= 180:
+            raise InputError(f"submap heading_interval must be in (0, 180] degrees, got {self.heading_interval}")
+        if self.frustum_margin is not None and not self.frustum_margin >= 0:
+            raise InputError(f"submap frustum_margin must be >= 0, got {self.frustum_margin}")
+        if not 0 <= self.min_visible_fraction <= 1:
+            raise InputError(f"submap min_visible_fraction must be in [0, 1], got {self.min_visible_fraction}")
         if self.max_points < 1 or self.min_instance_gaussians < 1:
             raise InputError("max_points and min_instance_gaussians must be >= 1")
 

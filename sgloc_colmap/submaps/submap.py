@@ -8,19 +8,20 @@ import numpy as np
 import pycolmap
 
 from ..io import rigid_from_matrix
-from .sampling import camera_centre, cube_membership
+from .sampling import camera_centre, cube_membership, viewing_direction
 
 
 @dataclass
 class SubmapInstance:
-    """The part of one map instance that lies inside a submap's context cube.
+    """The part of one map instance that lies inside a submap's context cube (and, with the frustum filter of
+    :class:`.config.SubmapConf`, that the submap's camera sees: "its Gaussians" below are those).
 
     Attributes:
         instance_id: the map's instance id (>= 1).
-        points: [P, 3] float32 world xyz of a random subset of its Gaussian centres in the cube.
+        points: [P, 3] float32 world xyz of a random subset of its Gaussian centres.
         colors: [P, 3] float32 RGB in [0, 1] of those Gaussians (view-independent colour).
-        mean_color: [3] mean RGB of all its Gaussians in the context cube.
-        num_gaussians: how many of its Gaussians lie in the context cube.
+        mean_color: [3] mean RGB of all its Gaussians.
+        num_gaussians: how many Gaussians it has.
         centroid: [3] mean of those Gaussian centres in the submap camera's frame (x right, y down, z forward).
     """
 
@@ -34,7 +35,8 @@ class SubmapInstance:
 
 @dataclass
 class Submap:
-    """A cubic region of the map centred on a sampled mapping pose, with the instances around it.
+    """A cubic region of the map centred on a sampled mapping pose, with the instances around it (several submaps
+    may share about one centre with different viewing directions).
 
     Both cubes are axis-aligned in the world frame and centred on the camera centre.
 
@@ -44,7 +46,7 @@ class Submap:
         cam_from_world: [4, 4] float64 world-to-camera pose of that image.
         side: region cube side in metres: a pose in the region belongs to the submap.
         context: context cube side in metres (>= side): where the instances are gathered.
-        instances: the instances with Gaussians in the context cube (may be empty).
+        instances: the instances with Gaussians in the context cube (that the camera sees; may be empty).
     """
 
     id: int
@@ -58,6 +60,11 @@ class Submap:
     def center(self) -> np.ndarray:
         """[3] camera centre in world coordinates (the cube's centre)."""
         return camera_centre(self.cam_from_world)
+
+    @property
+    def direction(self) -> np.ndarray:
+        """[3] unit viewing direction in world coordinates (the camera's z axis)."""
+        return viewing_direction(self.cam_from_world)
 
     @property
     def pose(self) -> pycolmap.Rigid3d:
