@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 import pycolmap
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from sgloc_colmap import logger
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.features import Features, extract, match_features
+from sgloc_colmap.localization import associate_points3D
 from sgloc_colmap.io import (
     atomic_write,
     load_image,
@@ -58,20 +58,6 @@ class ReferenceImage:
     point3D_ids: np.ndarray
 
 
-def associate(keypoints: np.ndarray, image: pycolmap.Image, tolerance: float = ASSOCIATION_TOLERANCE) -> np.ndarray:
-    """3D point id ``[N]`` (-1: none) of each keypoint ``[N, 2]`` from the model observation at its position."""
-    observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
-    ids = np.full(len(keypoints), -1, np.int64)
-    if not observed or not len(keypoints):
-        return ids
-    tree = cKDTree(np.array([xy for xy, _ in observed]))
-    distance, nearest = tree.query(keypoints.astype(np.float64))
-    point_ids = np.array([pid for _, pid in observed], np.int64)
-    close = distance <= tolerance
-    ids[close] = point_ids[nearest[close]]
-    return ids
-
-
 def extract_at(path: Path, camera: pycolmap.Camera, conf: str | dict, max_side: int | None) -> Features:
     """Features of an image file, extracted at ``max_side`` and returned in ``camera``'s pixel frame."""
     pixels, scaled = load_image(path, camera, max_side=max_side)
@@ -92,7 +78,8 @@ def reference_features(
     reference = {}
     for image in tqdm(registered_images(model), desc="baseline: reference features", unit="img"):
         feats = extract_at(image_dir / image.name, image.camera, conf, max_side)
-        reference[image.name] = ReferenceImage(feats, associate(feats.keypoints, image))
+        point3D_ids = associate_points3D(feats.keypoints, image, ASSOCIATION_TOLERANCE)
+        reference[image.name] = ReferenceImage(feats, point3D_ids)
     associated = np.mean([np.mean(r.point3D_ids >= 0) for r in reference.values()])
     logger.info(f"Baseline reference: {len(reference)} images, {associated:.0%} of the keypoints have a 3D point")
     if cache is not None:

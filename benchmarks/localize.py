@@ -1,4 +1,4 @@
-"""Localization benchmark: sgloc (refine pnp, and none for reference) side by side with an hloc-style
+"""Localization benchmark: sgloc (refine pnp, pnp+photos, and none for reference) side by side with an hloc-style
 structure-based baseline built from the same matcher (benchmarks/hloc_baseline.py), in one run. Prints a
 markdown table: median cm / deg, recall (5 cm, 5 deg) and seconds per query per stage.
 
@@ -19,8 +19,12 @@ nearest mapping views of the semantic retrieval's top submaps, hloc's pairs_from
 10 per query; ``all``: every mapping image; ``auto``: all when the map has at most 20 images), 2D-3D through the
 triangulated tracks, pycolmap LO-RANSAC PnP. Its retrieval stage is timed separately.
 
+``pnp+photos``: pnp, then the photo finish (sgloc_colmap.localization.photos) with the 3 mapping photos nearest to
+the refined pose and the baseline's triangulated model as its 3D points (on the real datasets that is also the
+map's source model).
+
     python benchmarks/localize.py [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
-        [--iterations N] [--max-queries N] [--modes pnp none]
+        [--iterations N] [--max-queries N] [--modes pnp pnp+photos none]
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs  # 
 
 DATASETS_DIR = ROOT.parent / "shared" / "datasets"
 FEATURES = "disk+lightglue"
+PHOTOS = 3  # mapping photos of the pnp+photos mode
 
 
 @dataclass
@@ -113,8 +118,10 @@ def mean_stages(entries: dict[str, Any]) -> dict[str, float]:
 
 def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_test: Path, topk: int) -> dict:
     results = work / f"results_sgloc_{mode}_{queries.stem}.txt"
+    refine, photos = ("pnp", PHOTOS) if mode == "pnp+photos" else (mode, 0)
     start = time.perf_counter()
-    steps.localize(prepared.map_dir, queries, prepared.images, results, mode, topk)
+    steps.localize(prepared.map_dir, queries, prepared.images, results, refine, topk, photos=photos,
+                   photos_model=prepared.baseline_model)
     wall = time.perf_counter() - start
     metrics = steps.evaluate(prepared.gt, results, list_test)
     stages = mean_stages(read_logs(results))
@@ -172,7 +179,8 @@ def main() -> None:
     parser.add_argument("--max-queries", type=int, help="evenly spaced queries per dataset (default: all)")
     parser.add_argument("--map-every", type=int, default=1, help="7scenes: map from every n-th of frames 0-395")
     parser.add_argument("--num-neighbors", type=int, default=10, help="pairs per image in known-pose triangulation")
-    parser.add_argument("--modes", nargs="+", choices=steps.REFINE_MODES, default=["pnp", "none"])
+    parser.add_argument("--modes", nargs="+", choices=(*steps.REFINE_MODES, "pnp+photos"),
+                        default=["pnp", "pnp+photos", "none"])
     parser.add_argument("--topk", type=int, default=5)
     parser.add_argument("--baseline-pairs", choices=("auto", "retrieval", "all"), default="auto")
     parser.add_argument("--quick", action="store_true", help="5 queries per dataset, 500 mapping iterations, pnp only")

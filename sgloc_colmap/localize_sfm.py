@@ -17,7 +17,8 @@ seconds and at the end (also on Ctrl-C), so an interruption loses little and nev
 ``resume`` skips the queries already in the results file (queries that got no pose are tried again).
 
 CLI: ``sgloc localize --map MAP_DIR --queries LIST --images DIR --results FILE [--retrieval PAIRS]
-[--refine pnp|icomma|none] [--topk K] [--resume]``.
+[--refine pnp|icomma|none] [--topk K] [--conf PRESET] [--photos N [--photos-model DIR --photos-images DIR]]
+[--resume]``.
 """
 
 from __future__ import annotations
@@ -115,6 +116,9 @@ def main(
     conf: LocalizerConf | str | dict[str, Any] | None = None,
     prepend_camera_name: bool = False,
     save_every: float = 30.0,
+    photos: int | None = None,
+    photos_model: str | Path | None = None,
+    photos_images: str | Path | None = None,
 ) -> dict[str, Any]:
     """Localize every query of ``queries`` against the map ``reference_sfm`` and write ``results`` and its logs.
 
@@ -124,7 +128,9 @@ def main(
         results: output results file; images: folder the query names are relative to;
         refine, topk: override ``conf``'s (default "pnp" and 5); conf: Localizer conf (preset name, dict, ...);
         resume: skip the queries already in ``results``; prepend_camera_name: as hloc;
-        save_every: seconds between intermediate writes of the results and logs.
+        save_every: seconds between intermediate writes of the results and logs;
+        photos: override ``conf``'s photo finish (mapping photos matched, 0: off); photos_model, photos_images: the
+            COLMAP model with 3D points and the image folder it uses (default: the map's source, from map.json).
     Returns:
         The logs dict (also written to ``<results>_logs.pkl``).
     Raises:
@@ -141,7 +147,8 @@ def main(
         raise InputError("query image folder not found", image_dir)
     query_list = parse_image_lists(queries, with_intrinsics=True)
     pairs = parse_retrieval(retrieval) if retrieval is not None else None
-    localizer = Localizer(reference_sfm, make_conf(conf, refine=refine, topk=topk))
+    localizer = Localizer(reference_sfm, make_conf(conf, refine=refine, topk=topk, photos=photos),
+                          source_model=photos_model, source_images=photos_images)
     if pairs is None:
         localizer.retriever  # noqa: B018 - fail now, not at every query, when the map has no submaps
 
@@ -194,6 +201,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--refine", choices=REFINE_MODES, help="fine stage (default: pnp)")
     parser.add_argument("--topk", type=int, help="coarse candidates per query (default: 5)")
     parser.add_argument("--conf", choices=sorted(confs), help="localizer preset (--refine/--topk override it)")
+    parser.add_argument("--photos", type=int, help="finish with this many mapping photos nearest to the refined "
+                        "pose, 2D-3D through the map's COLMAP points (default: the preset's; pnp+photos: 3)")
+    parser.add_argument("--photos-model", type=Path, help="COLMAP model with 3D points for --photos, triangulated "
+                        "with the localizer's features (default: the map's source model)")
+    parser.add_argument("--photos-images", type=Path, help="image folder of --photos-model (default: the map's)")
     parser.add_argument("--resume", action="store_true", help="skip the queries already in the results file")
     parser.add_argument("--prepend-camera-name", action="store_true",
                         help="write parent-folder/file names in the results (as hloc's option)")
@@ -202,7 +214,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run_from_args(args: argparse.Namespace) -> None:
     main(args.map_dir, args.queries, args.retrieval, None, None, args.results, images=args.images,
          refine=args.refine, topk=args.topk, resume=args.resume, conf=args.conf,
-         prepend_camera_name=args.prepend_camera_name)
+         prepend_camera_name=args.prepend_camera_name, photos=args.photos, photos_model=args.photos_model,
+         photos_images=args.photos_images)
 
 
 if __name__ == "__main__":

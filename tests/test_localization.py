@@ -267,3 +267,82 @@ def test_bad_queries_and_confs_are_clear_errors(room_map, splat_map, tmp_path):
     with pytest.raises(InputError, match="not a map directory"):
         Localizer(tmp_path)
     assert isinstance(make_conf(LocalizerConf(topk=2), refine="icomma"), LocalizerConf)
+
+
+def photo_model(splat_map: SplatMap, out_dir: Path) -> tuple[Path, Path]:
+    """A COLMAP model of the 6 mapping views whose 3D points are the views' DISK keypoints lifted with the rendered
+    depth (each observed where it was detected, as known-pose triangulation with these features gives), and the
+    views' images; returns (model folder, image folder)."""
+    from sgloc_colmap.features import extract
+    from sgloc_colmap.io import write_image
+    from sgloc_colmap.localization.geometry import liftable
+
+    images, model_dir = out_dir / "images", out_dir / "sparse"
+    images.mkdir(parents=True)
+    model_dir.mkdir()
+    model = pycolmap.Reconstruction()
+    model.add_camera_with_trivial_rig(camera())
+    K = np.array([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1]])
+    for i in range(NUM_VIEWS):
+        pose = view_pose(i)
+        render = render_numpy(splat_map, pose, camera())
+        write_image(images / f"view_{i:02d}.png", render["rgb"])
+        keypoints = extract(np.round(render["rgb"] * 255).astype(np.uint8)).keypoints.astype(np.float64)
+        keypoints = keypoints[liftable(keypoints, render["depth"], render["alpha"], 0.95, 0.05)]
+        image = pycolmap.Image(name=f"view_{i:02d}.png", keypoints=keypoints, camera_id=1, image_id=i + 1)
+        model.add_image_with_trivial_frame(image, rigid_from_matrix(pose))
+        for idx, xyz in enumerate(lift(keypoints, render["depth"], K, pose)):
+            track = pycolmap.Track()
+            track.add_element(i + 1, idx)
+            model.add_point3D(xyz, track, np.zeros(3, np.uint8))
+    model.write_text(model_dir)
+    return model_dir, images
+
+
+def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, splat_map, tmp_path):
+    from sgloc_colmap.localization.photos import ReferencePhotos, extraction_size
+
+    model_dir, images = photo_model(splat_map, tmp_path)
+    image, gt = query(splat_map, 2.5)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
+    localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2}, source_model=model_dir,
+                          source_images=images)
+    out = localizer.localize(image, camera(), coarse=coarse)
+    finish = out["candidates"][out["chosen"]]["photos"]
+    assert out["success"] and finish["accepted"] and finish["reason"] is None, finish
+    assert sorted(finish["photos"]) == ["view_02.png", "view_03.png"]  # the two nearest to view 2.5
+    assert out["num_inliers"] == finish["num_inliers"] >= localizer.conf.min_inliers
+    assert out["inlier_mask"].sum() == out["num_inliers"] and "photos" in out["timings"]
+    t, r = errors(matrix_from_rigid(out["cam_from_world"]), gt)
+    assert t < 0.01 and r < 0.3
+
+    # nothing matches the renders: the photos nearest to the coarse poses are tried, and find nothing either
+    noise = np.random.default_rng(1).random((HEIGHT, WIDTH, 3)).astype(np.float32)
+    out = localizer.localize(noise, camera(), coarse=coarse)
+    finish = out["candidates"][0]["photos"]
+    assert not out["success"] and finish["from"] == "coarse" and not finish["accepted"] and finish["reason"]
+
+    photos = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images)
+    assert [im.name for im in photos.nearest(view_pose(0), 3, 60.0)] == ["view_00.png", "view_01.png",
+                                                                         "view_02.png"]
+    backwards = view_pose(0).copy()
+    backwards[:3] = np.diag([-1.0, 1.0, -1.0]) @ backwards[:3]  # turned 180 degrees about its y axis
+    assert photos.nearest(backwards, 3, 60.0) == []
+    assert extraction_size(3072, 2048, "disk+lightglue") == (1024, 683) == extraction_size(1024, 683, "disk+lightglue")
+
+    (images / "view_03.png").unlink()  # a missing photo: logged, the render-based pose stays
+    localizer = Localizer(room_map, "pnp+photos", source_model=model_dir, source_images=images)
+    out = localizer.localize(image, camera(), coarse=coarse)
+    assert out["success"] and "view_03.png" in out["candidates"][out["chosen"]]["photos"]["reason"]
+
+
+def test_photo_finish_without_photos_keeps_the_render_based_pose(room_map, splat_map):
+    """The test map records no source model: the finish is skipped with the reason, the pose is pnp's."""
+    image, gt = query(splat_map, 1.5)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=10))]
+    out = Localizer(room_map, "pnp+photos").localize(image, camera(), coarse=coarse)
+    chosen = out["candidates"][out["chosen"]]
+    assert out["success"] and not chosen["photos"]["accepted"]
+    assert "does not record its source" in chosen["photos"]["reason"]
+    plain = Localizer(room_map).localize(image, camera(), coarse=coarse)
+    assert np.allclose(matrix_from_rigid(out["cam_from_world"]), matrix_from_rigid(plain["cam_from_world"]))

@@ -187,8 +187,10 @@ def test_baseline_association_and_pnp():
     image = pycolmap.Image(name="a.png", camera_id=1, image_id=1, keypoints=pixels[:5])
     for i in (1, 3):
         image.points2D[i].point3D_id = 10 + i
-    ids = baseline.associate(np.array([pixels[1] + 0.1, pixels[2], pixels[3], [1.0, 1.0]]), image)
+    keypoints = np.array([pixels[1] + 0.1, pixels[2], pixels[3], [1.0, 1.0]])
+    ids = baseline.associate_points3D(keypoints, image, baseline.ASSOCIATION_TOLERANCE)
     assert ids.tolist() == [11, -1, 13, -1]
+    assert baseline.associate_points3D(keypoints, image, 0.05).tolist() == [-1, -1, 13, -1]
 
 
 @pytest.mark.slow

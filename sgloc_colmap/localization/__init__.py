@@ -2,8 +2,8 @@
 
 ``Localizer(map_dir, conf).localize(image, camera, coarse=None) -> dict`` (see :mod:`.localizer`);
 :class:`LocalizerConf` and the named presets ``confs`` (see :mod:`.config`); the building blocks
-:func:`refine_pnp`, :func:`refine_icomma`, :func:`keep_mask`. ``sgloc_colmap.localize_sfm`` is the hloc-shaped
-batch entry point on top.
+:func:`refine_pnp`, :func:`refine_icomma`, :func:`keep_mask` and the photo finish :func:`finish_with_photos`;
+``sgloc_colmap.localize_sfm`` is the hloc-shaped batch entry point on top.
 """
 
 from .config import REFINE_MODES, IcommaConf, LocalizerConf, confs, make_conf
@@ -11,7 +11,9 @@ from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
 from .icomma import IcommaResult, refine_icomma
 from .localizer import Localizer
+from .photos import PhotoResult, ReferencePhotos, associate_points3D, finish_with_photos
 from .pnp import PnPResult, refine_pnp
 
-__all__ = ["Frame", "IcommaConf", "IcommaResult", "Localizer", "LocalizerConf", "PnPResult", "REFINE_MODES",
-           "candidate_psnrs", "confs", "keep_mask", "make_conf", "refine_icomma", "refine_pnp"]
+__all__ = ["Frame", "IcommaConf", "IcommaResult", "Localizer", "LocalizerConf", "PhotoResult", "PnPResult",
+           "REFINE_MODES", "ReferencePhotos", "associate_points3D", "candidate_psnrs", "confs", "finish_with_photos",
+           "keep_mask", "make_conf", "refine_icomma", "refine_pnp"]

@@ -71,6 +71,16 @@ class LocalizerConf:
     # them at most this far (pixels; 0: off), see pnp.subpixel
     pnp_icomma_steps: int = 0  # finish pnp with this many icomma steps at the finest icomma level (0: none)
     icomma: IcommaConf = field(default_factory=IcommaConf)
+    # Finish with real photos (see :mod:`.photos`): the chosen refined pose re-estimated from the nearest mapping
+    # photos through the 3D points of the map's COLMAP model; pixels of the feature extractor's resolution
+    photos: int = 0  # photos matched (0: off)
+    photo_max_angle: float = 60.0  # degrees between the viewing directions of the pose and of a photo
+    photo_association_px: float = 0.1  # a photo keypoint takes the 3D point observed this close to it (the
+    # model triangulated with these features: the same positions; any other model: only where they coincide)
+    photo_max_error: float = 4.0  # RANSAC threshold
+    photo_max_change: float = 0.05  # accept the new pose only this close to the render-based one (radians +
+    # translation relative to the median depth of its points)
+    photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones
     # Execution
     device: str = "cpu"
     backend: str | None = None  # renderer backend (None: sgloc_colmap.render's automatic choice)
@@ -92,6 +102,8 @@ class LocalizerConf:
             raise InputError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
         if self.topk < 1 or self.max_refine < 1 or self.pnp_iterations < 1:
             raise InputError("topk, max_refine and pnp_iterations must be >= 1")
+        if self.photos < 0:
+            raise InputError(f"photos must be >= 0, got {self.photos}")
         if (self.max_side is not None and self.max_side < 16) or self.filter_max_side < 16:
             raise InputError("max_side and filter_max_side must be >= 16 pixels")
         if not 0.0 <= self.icomma.lambda_match <= 1.0:
@@ -103,6 +115,7 @@ class LocalizerConf:
 confs: dict[str, dict[str, Any]] = {
     "pnp": {"refine": "pnp"},
     "pnp+icomma": {"refine": "pnp", "pnp_icomma_steps": 20},
+    "pnp+photos": {"refine": "pnp", "photos": 3},
     "icomma": {"refine": "icomma"},
     "none": {"refine": "none"},
     "coarse": {"refine": "none", "filter": False},  # retrieval's top-1 pose, no rendering at all

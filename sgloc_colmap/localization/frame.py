@@ -43,7 +43,8 @@ class Frame:
     """A pinhole query image at one resolution, with lazily computed features and smaller copies.
 
     Attributes:
-        image: HxWx3 float32 in [0, 1]; camera: PINHOLE pycolmap.Camera of these pixels; K: [3, 3] float64.
+        image: HxWx3 float32 in [0, 1]; camera: PINHOLE pycolmap.Camera of these pixels; K: [3, 3] float64;
+        full: the query at its own (undistorted) resolution, itself unless made smaller by :meth:`from_query`.
     """
 
     def __init__(self, image: np.ndarray, camera: pycolmap.Camera):
@@ -52,14 +53,19 @@ class Frame:
         self._features: dict[str, Features] = {}
         self._scaled: dict[int, Frame] = {}
         self._tensor: torch.Tensor | None = None
+        self.full = self
 
     @classmethod
     def from_query(cls, image: np.ndarray, camera: pycolmap.Camera, max_side: int | None) -> Frame:
         """Undistort a query (any camera model) and downscale it to ``max_side`` (its longer side)."""
         image, camera = as_pinhole(image, camera)
+        full = cls(image, camera)
         width, height = scaled_size(camera.width, camera.height, max_side)
-        image, camera = resize_image(image, camera, width, height)
-        return cls(image, camera)
+        if (width, height) == full.size:
+            return full
+        frame = cls(*resize_image(image, camera, width, height))
+        frame.full = full
+        return frame
 
     @property
     def size(self) -> tuple[int, int]:

@@ -3,7 +3,8 @@
 Stages: coarse candidates (semantic retrieval of submaps, or poses given by the caller) -> candidate filter
 (renders at low resolution compared by PSNR, :mod:`.filtering`) -> refinement of the best kept candidates
 (``pnp`` / ``icomma`` / ``none``) -> choice of the refined pose whose render agrees best with the query (PnP
-inliers for ``pnp``, then PSNR; PSNR for ``icomma`` and ``none``). A query that cannot be refined gets its best
+inliers for ``pnp``, then PSNR; PSNR for ``icomma`` and ``none``) -> with ``conf.photos``, the photo finish of the
+chosen pose from the nearest real mapping photos (:mod:`.photos`). A query that cannot be refined gets its best
 coarse pose, ``success=False`` and the reason, as hloc falls back to the top retrieved image.
 """
 
@@ -27,6 +28,7 @@ from .config import LocalizerConf, make_conf
 from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
 from .icomma import refine_icomma
+from .photos import ReferencePhotos, finish_with_photos
 from .pnp import refine_pnp
 from .rendering import psnr, render_numpy
 
@@ -61,12 +63,16 @@ class Localizer:
         map_dir: a map directory written by ``sgloc map`` (with ``submaps/`` and ``retrieval/`` for semantic
             retrieval; without them, pass coarse poses to :meth:`localize`).
         conf: None (the ``pnp`` preset), a preset name in ``confs``, a dict of fields or a LocalizerConf.
+        source_model, source_images: the COLMAP model (with 3D points) and image folder of the mapping photos for
+            ``conf.photos`` (default: those ``map.json`` records).
     Raises:
         InputError: not a (complete) map directory, or an invalid conf.
     """
 
-    def __init__(self, map_dir: str | Path, conf: LocalizerConf | str | dict[str, Any] | None = None):
+    def __init__(self, map_dir: str | Path, conf: LocalizerConf | str | dict[str, Any] | None = None,
+                 source_model: str | Path | None = None, source_images: str | Path | None = None):
         self.conf = make_conf(conf)
+        self.source = (source_model, source_images)
         self.map_dir = Path(map_dir)
         self.map = SplatMap.load(self.map_dir, device=self.conf.device)
         sides = [max(c.width, c.height) for c in self.map.reference.cameras.values()]
@@ -83,6 +89,16 @@ class Localizer:
 
             self._retriever = SemanticRetriever.load(self.map_dir, device=self.conf.device)
         return self._retriever
+
+    @functools.cached_property
+    def photos(self) -> ReferencePhotos | str:
+        """The mapping photos for the photo finish, or why there are none (loaded on first use)."""
+        names = {im.name for im in self.map.reference.images.values()}
+        try:
+            return ReferencePhotos.from_source(self.map.info, names, *self.source)
+        except InputError as e:
+            logger.warning(f"localize: no photo finish ({e})")
+            return str(e)
 
     @functools.cached_property
     def reference_poses(self) -> dict[str, pycolmap.Rigid3d]:
@@ -141,6 +157,30 @@ class Localizer:
         candidate.update(refined=rigid_from_matrix(pose), refined_psnr=refined_psnr)
         candidate["final_score"] = float(candidate["match_inliers"]) if conf.refine == "pnp" else refined_psnr
 
+    def finish(self, frame: Frame, candidate: dict[str, Any], refined: bool) -> bool:
+        """The photo finish (:mod:`.photos`) of a candidate from its refined pose, or from its coarse pose when
+        ``refined`` is False; sets ``photos`` (its log) and, when the new pose is accepted, ``refined``,
+        ``num_inliers`` and ``inlier_mask``, in place. Returns whether it was accepted."""
+        start = time.perf_counter()
+        photos = self.photos
+        if isinstance(photos, str):
+            candidate["photos"] = {"accepted": False, "reason": photos}
+            return False
+        conf = self.conf
+        pose = matrix_from_rigid(candidate["refined"] if refined else candidate["cam_from_world"])
+        try:
+            result = finish_with_photos(photos, frame.full, pose, conf, conf.min_inliers if refined else
+                                        conf.accept_inliers, conf.photo_max_change if refined else None)
+        except InputError as e:  # an unreadable photo: the pose stays as it is
+            candidate["photos"] = {"accepted": False, "reason": str(e)}
+            return False
+        candidate["photos"] = {**result.log(), "from": "refined" if refined else "coarse"}
+        if result.accepted:
+            candidate.update(refined=rigid_from_matrix(result.cam_from_world), num_inliers=result.num_inliers,
+                             inlier_mask=result.inlier_mask, reason=None)
+        candidate["timings"]["photos"] = time.perf_counter() - start
+        return result.accepted
+
     def render_psnr(self, frame: Frame, cam_from_world: np.ndarray) -> float:
         """PSNR (dB) of the render at ``cam_from_world`` [4, 4], at the filter's resolution."""
         small = frame.scaled(self.conf.filter_max_side)
@@ -159,8 +199,8 @@ class Localizer:
         Returns:
             dict with "cam_from_world" (pycolmap.Rigid3d), "num_inliers" (int), "inlier_mask" (bool [M] over the
             chosen candidate's 2D-3D matches), "candidates" (list of dicts, see :func:`_candidate`), "chosen"
-            (index into candidates), "timings" {"retrieval", "filter", "refine", "total"} in seconds, "success",
-            "reason" (None, or why the pose is a coarse one), "retrieval" (method and reason).
+            (index into candidates), "timings" {"retrieval", "filter", "refine", ["photos",] "total"} in seconds,
+            "success", "reason" (None, or why the pose is a coarse one), "retrieval" (method and reason).
         Raises:
             InputError: the image does not fit its camera, the camera cannot be undistorted, no coarse candidate.
         """
@@ -186,6 +226,16 @@ class Localizer:
         timings["refine"] = time.perf_counter() - start - timings["retrieval"] - timings["filter"]
         best = candidates[chosen]
         success = best["refined"] is not None
+        if self.conf.photos and self.conf.refine != "none":
+            finish_start = time.perf_counter()
+            if success:
+                self.finish(frame, best, refined=True)
+            else:  # as hloc: the photos nearest to the best coarse poses
+                for i in order[: self.conf.photo_fallbacks]:
+                    if self.finish(frame, candidates[i], refined=False):
+                        chosen, best, success = i, candidates[i], True
+                        break
+            timings["photos"] = time.perf_counter() - finish_start
         reason = None if success else f"no candidate could be refined, coarse pose kept ({best['reason']})"
         if not success:
             logger.debug(f"localize: {reason}")

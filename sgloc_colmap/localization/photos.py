@@ -1,0 +1,219 @@
+"""``photos`` finish: the refined pose re-estimated from the real mapping photos nearest to it, through the 3D points
+of the map's COLMAP model.
+
+Why: the render-based rounds lift keypoints with the map's rendered depth and find them in renders made at the
+map's training resolution. Where the map is built from few views, its depth between the COLMAP points is off by
+more than the points themselves (castle_p19: ~4 cm at 8 m), and where it is trained at a lower resolution than the
+queries, its renders hold less detail than the photos; both bound the pose. Once the pose is right to within a few
+pixels, the photos taken nearest to it are the images to match (as hloc matches the retrieved ones), and the
+photo keypoints that coincide with observations of the model's triangulated points give exact 2D-3D matches.
+
+Steps (:func:`finish_with_photos`): the ``conf.photos`` mapping photos nearest to the pose whose viewing
+directions are within ``conf.photo_max_angle``; their features at the feature conf's resolution (cached per photo),
+each keypoint tied to the 3D point observed within ``conf.photo_association_px`` of it; the query (full resolution,
+pinhole) matched with each photo; PnP + LO-RANSAC over the unique (query keypoint, 3D point) pairs. The new pose
+replaces the render-based one when it has ``conf.min_inliers`` inliers and lies within ``conf.photo_max_change``
+of it (radians + translation relative to the scene depth), so a wrong association cannot move a right pose far.
+When no candidate could be refined against the renders, the same step from the best coarse candidates (at most
+``conf.photo_fallbacks``) is what hloc does with retrieved images; its pose is accepted with
+``conf.accept_inliers`` inliers.
+
+It needs the map's source COLMAP model with 3D points and its images (``map.json``'s ``source``), or the model and
+image folder given to the :class:`~.localizer.Localizer`; without them the finish is skipped with the reason.
+Pixel convention: COLMAP (top-left pixel centre at (0.5, 0.5)), full-resolution pixels of each image.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+from ..features import Features, extract, match_features, resolve_conf
+from ..io import load_image, load_reconstruction, matrix_from_rigid, resize_image, scaled_size
+from .config import LocalizerConf
+from .frame import Frame
+from .geometry import pose_change
+from .pnp import estimate_pose, subpixel
+
+
+def associate_points3D(keypoints: np.ndarray, image: pycolmap.Image, tolerance: float) -> np.ndarray:
+    """3D point id ``[N]`` (-1: none) of each keypoint ``[N, 2]`` of ``image``: that of the model observation
+    within ``tolerance`` pixels of it (the nearest one)."""
+    observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+    ids = np.full(len(keypoints), -1, np.int64)
+    if not observed or not len(keypoints):
+        return ids
+    distance, nearest = cKDTree(np.array([xy for xy, _ in observed])).query(keypoints.astype(np.float64))
+    point_ids = np.array([pid for _, pid in observed], np.int64)
+    close = distance <= tolerance
+    ids[close] = point_ids[nearest[close]]
+    return ids
+
+
+def extraction_size(width: int, height: int, conf: str | dict[str, Any]) -> tuple[int, int]:
+    """(width, height) of the image that the extractor of ``conf`` sees for an image of this size."""
+    return scaled_size(width, height, resolve_conf(conf)["extractor"]["resize_max"])
+
+
+@dataclass
+class PhotoFeatures:
+    """Features of one mapping photo (full-resolution pixels), the 3D point at each keypoint (``[N]``, -1: none)
+    and the photo as the extractor saw it (HxWx3 float32, for sub-pixel tracking)."""
+
+    features: Features
+    point3D_ids: np.ndarray
+    image: np.ndarray
+
+
+class ReferencePhotos:
+    """The mapping photos of a map: their COLMAP model (cameras at full resolution, poses, 3D points) and folder.
+
+    Args:
+        model: COLMAP model with 3D points and their observations; image_dir: its images;
+        names: the photos to use (default: every registered image of the model).
+    Raises:
+        InputError: the model has no 3D points, or none of ``names`` is registered in it.
+    """
+
+    def __init__(self, model: pycolmap.Reconstruction, image_dir: str | Path, names: set[str] | None = None):
+        if model.num_points3D() == 0:
+            raise InputError("the map's COLMAP model has no 3D points to finish with photos")
+        self.model, self.image_dir = model, Path(image_dir)
+        self.images = [im for im in model.images.values() if im.has_pose and (names is None or im.name in names)]
+        if not self.images:
+            raise InputError("none of the map's images is registered in its COLMAP model")
+        self.centers = np.stack([im.projection_center() for im in self.images])
+        self.directions = np.stack([im.viewing_direction() for im in self.images])
+        self._features: dict[tuple[str, str], PhotoFeatures] = {}
+
+    @classmethod
+    def from_source(cls, info: dict[str, Any], names: set[str], model: str | Path | None = None,
+                    image_dir: str | Path | None = None) -> ReferencePhotos:
+        """The photos of a map from its ``map.json`` ``info`` (``source``), or from the given model and folder."""
+        source = info.get("source", {})
+        model, image_dir = model or source.get("colmap"), image_dir or source.get("images")
+        if not model or not image_dir:
+            raise InputError("the map does not record its source COLMAP model and images")
+        if not Path(image_dir).is_dir():
+            raise InputError("the map's source image folder is missing", Path(image_dir))
+        return cls(load_reconstruction(model), image_dir, names)
+
+    def nearest(self, cam_from_world: np.ndarray, count: int, max_angle: float) -> list[pycolmap.Image]:
+        """Up to ``count`` photos nearest to the camera of ``cam_from_world`` [4, 4] (by centre), among those
+        whose viewing direction is within ``max_angle`` degrees of its own."""
+        rot, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+        center, direction = -rot.T @ t, rot[2]
+        alike = self.directions @ direction >= np.cos(np.deg2rad(max_angle))
+        distance = np.where(alike, np.linalg.norm(self.centers - center, axis=1), np.inf)
+        order = [i for i in np.argsort(distance, kind="stable")[:count] if np.isfinite(distance[i])]
+        return [self.images[i] for i in order]
+
+    def features(self, image: pycolmap.Image, conf: str | dict[str, Any], tolerance_px: float) -> PhotoFeatures:
+        """Features of a photo with ``conf`` and their 3D points (``tolerance_px`` in pixels of the extractor's
+        resolution); computed once per photo and conf.
+
+        Raises:
+            InputError: the photo is missing, unreadable or of another size than its camera.
+        """
+        key = (image.name, json.dumps(conf, sort_keys=True))
+        if key not in self._features:
+            pixels, _ = load_image(self.image_dir / image.name, image.camera)
+            feats = extract(pixels, conf)
+            seen = resize_image(pixels, None, *extraction_size(image.camera.width, image.camera.height, conf))[0]
+            scale = image.camera.width / seen.shape[1]
+            ids = associate_points3D(feats.keypoints, image, tolerance_px * scale)
+            self._features[key] = PhotoFeatures(feats, ids, seen)
+        return self._features[key]
+
+
+def _common_size(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both images zero-padded at the bottom and right to the same size (OpenCV's tracker needs it; pixel
+    coordinates do not change)."""
+    height, width = max(a.shape[0], b.shape[0]), max(a.shape[1], b.shape[1])
+    return tuple(np.pad(x, ((0, height - x.shape[0]), (0, width - x.shape[1]), (0, 0))) for x in (a, b))
+
+
+@dataclass
+class PhotoResult:
+    """Outcome of the finish: ``cam_from_world`` [4, 4] (None when it found no pose), PnP inliers over the 2D-3D
+    matches (``inlier_mask`` [M]), the photos matched, raw matches, 2D-3D matches, whether the pose was accepted
+    and why not (``reason``), seconds per step."""
+
+    cam_from_world: np.ndarray | None = None
+    num_inliers: int = 0
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    photos: list[str] = field(default_factory=list)
+    num_matches: int = 0
+    num_points: int = 0
+    accepted: bool = False
+    reason: str | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def log(self) -> dict[str, Any]:
+        """The entry of a query's logs (no arrays)."""
+        return {"photos": self.photos, "num_matches": self.num_matches, "num_points": self.num_points,
+                "num_inliers": self.num_inliers, "accepted": self.accepted, "reason": self.reason}
+
+
+def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
+                       min_inliers: int, max_change: float | None) -> PhotoResult:
+    """Re-estimate ``cam_from_world`` [4, 4] of the full-resolution pinhole ``query`` from the nearest photos
+    (see the module docstring); the pose is accepted with ``min_inliers`` inliers and, unless ``max_change`` is
+    None, at most that far from ``cam_from_world`` (radians + translation relative to the scene depth)."""
+    result = PhotoResult()
+    start = time.perf_counter()
+    chosen = photos.nearest(cam_from_world, conf.photos, conf.photo_max_angle)
+    result.photos = [im.name for im in chosen]
+    if not chosen:
+        result.reason = f"no mapping photo looks within {conf.photo_max_angle} deg of the pose"
+        return result
+    query_features = query.features(conf.features)
+    seen = query.scaled(max(extraction_size(*query.size, conf.features)))  # the query as the extractor saw it
+    query_scale = np.array(query.size) / np.array(seen.size)
+    result.timings["extract"] = time.perf_counter() - start
+    pairs: dict[tuple[int, int], np.ndarray] = {}  # (query keypoint, 3D point) -> query pixel
+    for image in chosen:
+        ref = photos.features(image, conf.features, conf.photo_association_px)
+        matches, _ = match_features(query_features, ref.features, conf.features)
+        result.num_matches += len(matches)
+        matches = matches[ref.point3D_ids[matches[:, 1]] >= 0] if len(matches) else matches
+        points = query_features.keypoints[matches[:, 0]].astype(np.float64)
+        if conf.subpixel_px > 0 and len(matches):
+            # the photo's keypoints are where its 3D points were observed: find them in the query to sub-pixel
+            photo_scale = np.array([image.camera.width, image.camera.height]) / ref.image.shape[1::-1]
+            photo_image, query_image = _common_size(ref.image, seen.image)
+            points = subpixel(photo_image, query_image, ref.features.keypoints[matches[:, 1]] / photo_scale,
+                              points / query_scale, conf.subpixel_px) * query_scale
+        for (q, r), xy in zip(matches.tolist(), points):
+            pairs.setdefault((q, int(ref.point3D_ids[r])), xy)
+    result.timings["match"] = time.perf_counter() - start - result.timings["extract"]
+    result.num_points = len(pairs)
+    if len(pairs) < max(min_inliers, 4):
+        result.reason = f"{len(pairs)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
+        return result
+    points2D = np.array(list(pairs.values()), dtype=np.float64)
+    points3D = np.array([photos.model.points3D[pid].xyz for _, pid in pairs])
+    max_error = conf.photo_max_error * float(query_scale.mean())
+    ret = estimate_pose(points2D, points3D, query.camera, max_error)
+    result.timings["pnp"] = time.perf_counter() - start - result.timings["extract"] - result.timings["match"]
+    if ret is None:
+        result.reason = f"no PnP pose from {len(pairs)} 2D-3D matches"
+        return result
+    result.cam_from_world = matrix_from_rigid(ret["cam_from_world"])
+    result.num_inliers, result.inlier_mask = int(ret["num_inliers"]), np.asarray(ret["inlier_mask"], dtype=bool)
+    depth = points3D @ cam_from_world[:3, :3].T[:, 2] + cam_from_world[2, 3]
+    change = pose_change(cam_from_world, result.cam_from_world, float(np.median(np.abs(depth))))
+    if result.num_inliers < min_inliers:
+        result.reason = f"{result.num_inliers} PnP inliers (need {min_inliers})"
+    elif max_change is not None and change > max_change:
+        result.reason = f"the photos' pose is {change:.3f} away from the render-based one (max {max_change})"
+    result.accepted = result.reason is None
+    return result
