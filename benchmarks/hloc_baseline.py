@@ -30,7 +30,6 @@ from tqdm import tqdm
 from sgloc_colmap import logger
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.features import Features, extract, match_features
-from sgloc_colmap.localization import associate_points3D
 from sgloc_colmap.io import (
     atomic_write,
     load_image,
@@ -41,6 +40,7 @@ from sgloc_colmap.io import (
     write_logs,
     write_poses,
 )
+from sgloc_colmap.localization import associate_points3D
 
 ASSOCIATION_TOLERANCE = 0.5  # pixels: a re-extracted keypoint and the model's observation of it coincide
 

@@ -91,7 +91,7 @@ class Localizer:
         return self._retriever
 
     @functools.cached_property
-    def photos(self) -> ReferencePhotos | str:
+    def reference_photos(self) -> ReferencePhotos | str:
         """The mapping photos for the photo finish, or why there are none (loaded on first use)."""
         names = {im.name for im in self.map.reference.images.values()}
         try:
@@ -161,8 +161,7 @@ class Localizer:
         """The photo finish (:mod:`.photos`) of a candidate from its refined pose, or from its coarse pose when
         ``refined`` is False; sets ``photos`` (its log) and, when the new pose is accepted, ``refined``,
         ``num_inliers`` and ``inlier_mask``, in place. Returns whether it was accepted."""
-        start = time.perf_counter()
-        photos = self.photos
+        photos = self.reference_photos
         if isinstance(photos, str):
             candidate["photos"] = {"accepted": False, "reason": photos}
             return False
@@ -175,10 +174,10 @@ class Localizer:
             candidate["photos"] = {"accepted": False, "reason": str(e)}
             return False
         candidate["photos"] = {**result.log(), "from": "refined" if refined else "coarse"}
+        candidate["timings"]["photos"] = sum(result.timings.values())
         if result.accepted:
             candidate.update(refined=rigid_from_matrix(result.cam_from_world), num_inliers=result.num_inliers,
                              inlier_mask=result.inlier_mask, reason=None)
-        candidate["timings"]["photos"] = time.perf_counter() - start
         return result.accepted
 
     def render_psnr(self, frame: Frame, cam_from_world: np.ndarray) -> float:

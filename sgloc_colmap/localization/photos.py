@@ -41,7 +41,7 @@ from ..io import load_image, load_reconstruction, matrix_from_rigid, resize_imag
 from .config import LocalizerConf
 from .frame import Frame
 from .geometry import pose_change
-from .pnp import estimate_pose, subpixel
+from .pnp import _tick, estimate_pose, subpixel
 
 
 def associate_points3D(keypoints: np.ndarray, image: pycolmap.Image, tolerance: float) -> np.ndarray:
@@ -160,7 +160,8 @@ class PhotoResult:
     def log(self) -> dict[str, Any]:
         """The entry of a query's logs (no arrays)."""
         return {"photos": self.photos, "num_matches": self.num_matches, "num_points": self.num_points,
-                "num_inliers": self.num_inliers, "accepted": self.accepted, "reason": self.reason}
+                "num_inliers": self.num_inliers, "accepted": self.accepted, "reason": self.reason,
+                "timings": dict(self.timings)}
 
 
 def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
@@ -178,7 +179,7 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
     query_features = query.features(conf.features)
     seen = query.scaled(max(extraction_size(*query.size, conf.features)))  # the query as the extractor saw it
     query_scale = np.array(query.size) / np.array(seen.size)
-    result.timings["extract"] = time.perf_counter() - start
+    start = _tick(result.timings, "extract", start)
     pairs: dict[tuple[int, int], np.ndarray] = {}  # (query keypoint, 3D point) -> query pixel
     for image in chosen:
         ref = photos.features(image, conf.features, conf.photo_association_px)
@@ -194,7 +195,7 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
                               points / query_scale, conf.subpixel_px) * query_scale
         for (q, r), xy in zip(matches.tolist(), points):
             pairs.setdefault((q, int(ref.point3D_ids[r])), xy)
-    result.timings["match"] = time.perf_counter() - start - result.timings["extract"]
+    start = _tick(result.timings, "match", start)  # with each photo's extraction on its first use
     result.num_points = len(pairs)
     if len(pairs) < max(min_inliers, 4):
         result.reason = f"{len(pairs)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
@@ -203,7 +204,7 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
     points3D = np.array([photos.model.points3D[pid].xyz for _, pid in pairs])
     max_error = conf.photo_max_error * float(query_scale.mean())
     ret = estimate_pose(points2D, points3D, query.camera, max_error)
-    result.timings["pnp"] = time.perf_counter() - start - result.timings["extract"] - result.timings["match"]
+    _tick(result.timings, "pnp", start)
     if ret is None:
         result.reason = f"no PnP pose from {len(pairs)} 2D-3D matches"
         return result
