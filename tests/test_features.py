@@ -185,6 +185,34 @@ def test_networks_are_cached(monkeypatch):
     clear_cache()
 
 
+def test_disk_extractor_matches_kornia_and_reuses_dense_passes(crop_source, monkeypatch):
+    """The split dense pass + detection gives kornia's DISK output exactly; inside reuse_dense_passes the same
+    pixels run the network once (for any extractor instance), other pixels run it again; outside nothing is kept."""
+    image = torch.from_numpy(np.ascontiguousarray(crop_source[:200, :300])).permute(2, 0, 1)[None]  # not /16
+    extractor = DiskExtractor(dict(DiskExtractor.defaults))
+    with torch.inference_mode():
+        reference = extractor.net(image, n=2048, window_size=5, score_threshold=0.0, pad_if_not_divisible=True)[0]
+        ours = extractor(image)
+    np.testing.assert_array_equal(ours["keypoints"].numpy(), reference.keypoints.numpy())
+    np.testing.assert_array_equal(ours["descriptors"].numpy(), reference.descriptors.numpy())
+    passes: list[tuple] = []
+    real = extractor.net.heatmap_and_dense_descriptors
+    other = DiskExtractor(dict(DiskExtractor.defaults))
+    for net in (extractor.net, other.net):
+        monkeypatch.setattr(net, "heatmap_and_dense_descriptors", lambda x: passes.append(x.shape) or real(x))
+    with torch.inference_mode():
+        with extractors.reuse_dense_passes():
+            first = extractor.dense(image)
+            again = other.dense(image.clone())
+            assert len(passes) == 1 and again[1] is first[1]
+            extractor.dense(image.flip(-1))
+            assert len(passes) == 2
+        extractor.dense(image)
+        extractor.dense(image)
+    assert len(passes) == 4
+    assert first[0].shape == (1, 1, 200, 300) and first[1].shape == (1, 128, 200, 300)
+
+
 # --- pixel convention -------------------------------------------------------------------------------------------
 
 

@@ -13,6 +13,7 @@ import torch
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.evaluate import pose_errors
 from sgloc_colmap.io import matrix_from_rigid, rigid_from_matrix
+from sgloc_colmap.localization import localizer as localizer_module
 from sgloc_colmap.localization import Frame, Localizer, LocalizerConf, keep_mask, make_conf, refine_icomma, refine_pnp
 from sgloc_colmap.localization.geometry import apply_increment, lift, project
 from sgloc_colmap.threads import limit_threads
@@ -240,6 +241,36 @@ def test_failed_refinement_falls_back_to_the_coarse_pose(room_map, splat_map):
     assert out["num_inliers"] == 0 and len(out["inlier_mask"]) == 0
     chosen = out["candidates"][out["chosen"]]
     assert np.allclose(matrix_from_rigid(out["cam_from_world"]), matrix_from_rigid(chosen["cam_from_world"]))
+
+
+@pytest.mark.parametrize("refine_dropped", [True, False])
+def test_dropped_candidates_are_refined_when_no_kept_one_is(room_map, splat_map, monkeypatch, refine_dropped):
+    """min_psnr above every render keeps only the best one; its refinement is made to fail (as on a map that
+    renders unlike the photos): the dropped candidate refines next, unless refine_dropped is off."""
+    image, gt = query(splat_map, 2.0)
+    coarse = [perturb(gt, 0.05, 2.0, seed=3), perturb(gt, 0.05, 2.0, seed=4)]
+    real = localizer_module.refine_pnp
+    calls: list[np.ndarray] = []
+
+    def first_fails(splat, frame, pose, conf):
+        calls.append(pose)
+        out = real(splat, frame, pose, conf)
+        if len(calls) == 1:
+            out.reason = "made to fail"
+        return out
+
+    monkeypatch.setattr(localizer_module, "refine_pnp", first_fails)
+    localizer = Localizer(room_map, {"min_psnr": 99.0, "refine_dropped": refine_dropped})
+    out = localizer.localize(image, camera(), coarse=[rigid_from_matrix(p) for p in coarse])
+    kept = [c["kept"] for c in out["candidates"]]
+    assert sorted(kept) == [False, True] and np.allclose(calls[0], coarse[kept.index(True)])
+    if refine_dropped:
+        assert out["success"] and out["chosen"] == kept.index(False) and len(calls) == 2
+        t, r = errors(matrix_from_rigid(out["cam_from_world"]), gt)
+        assert t < 0.01 and r < 0.3
+    else:
+        assert not out["success"] and out["chosen"] == kept.index(True) and len(calls) == 1
+        assert "dropped by the PSNR filter" in out["candidates"][kept.index(False)]["reason"]
 
 
 def test_none_mode_and_coarse_preset(room_map, splat_map):

@@ -22,6 +22,7 @@ from sgloc_colmap.retrieval import (
     make_encoder, make_retrieval_conf, symmetric_info_nce, train_retrieval,
 )
 from sgloc_colmap.retrieval.batching import ATTRIBUTES_3D, attributes_2d
+from sgloc_colmap.retrieval.encoders import segment_means
 from sgloc_colmap.retrieval.instances2d import select_segments
 from sgloc_colmap.retrieval.storage import RETRIEVAL_DIR
 from sgloc_colmap.retrieval.train import training_targets
@@ -177,6 +178,16 @@ def test_extract_instances_attributes() -> None:
     assert (instances.labels == -1).sum() == 1
     kept = select_segments(labels, min_area=0.0, max_instances=2)
     assert sorted(np.unique(kept).tolist()) == [-1, 0, 1]  # the two largest
+
+
+def test_segment_means_against_a_loop() -> None:
+    rng = np.random.default_rng(0)
+    values, labels = rng.random((30, 40, 5), dtype=np.float32), rng.integers(-1, 4, (30, 40))
+    labels[labels == 2] = 3  # segment 2 empty
+    means = segment_means(values, labels, 5)  # segment 4 beyond the labels
+    expected = [values[labels == k].mean(0) if (labels == k).any() else np.zeros(5) for k in range(5)]
+    np.testing.assert_allclose(means, expected, rtol=1e-5, atol=1e-6)
+    assert means.dtype == np.float32
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from .api import Features, clear_cache, extract, match, match_features
 from .conf import DEFAULT_CONF, confs, resolve_conf
+from .extractors import reuse_dense_passes
 from .weights import MissingWeightsError
 
 __all__ = [
@@ -25,4 +26,5 @@ __all__ = [
     "match",
     "match_features",
     "resolve_conf",
+    "reuse_dense_passes",
 ]

@@ -11,13 +11,44 @@ are loaded strictly from the local files, so no weights are ever fetched from th
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import hashlib
+from collections.abc import Iterator
 from typing import Any
 
 import kornia.feature as KF
 import torch
+import torch.nn.functional as F
+from kornia.feature.disk.detector import heatmap_to_keypoints
 from torch import nn
 
 from .weights import load_weights
+
+
+# Inside reuse_dense_passes(): the last dense DISK pass, keyed by its input's pixels (None outside)
+_last_dense: contextvars.ContextVar[dict | None] = contextvars.ContextVar("last_dense_disk_pass", default=None)
+
+
+@contextlib.contextmanager
+def reuse_dense_passes() -> Iterator[None]:
+    """Inside, a DISK dense pass over the same pixels as the previous one is not run again but reused.
+
+    A query's pass serves both its retrieval (descriptors pooled per instance) and its keypoints for matching,
+    ~0.5 s of a 384x288 query on a 2-core CPU. Only the last pass is kept (~0.15 GB at 640x480), and only
+    within the block, so that nothing lingers after a query. Every DiskExtractor has the same weights (one file,
+    loaded strictly), hence one memo for all of them.
+    """
+    token = _last_dense.set({})
+    try:
+        yield
+    finally:
+        _last_dense.reset(token)
+
+
+def _pixels_key(image: torch.Tensor) -> tuple:
+    pixels = image.detach().cpu().contiguous().numpy()
+    return image.shape, str(image.dtype), str(image.device), hashlib.blake2b(pixels.tobytes(), digest_size=16).digest()
 
 
 class DiskExtractor(nn.Module):
@@ -35,16 +66,30 @@ class DiskExtractor(nn.Module):
         self.net.load_state_dict(load_weights("disk-depth-save.pth")["extractor"], strict=True)
         self.eval()
 
+    def dense(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network's dense output for ``image`` ``(1, 3, H, W)`` (any size: zero-padded to a multiple of 16
+        inside, as kornia pads): detection logits ``(1, 1, H, W)`` and descriptors ``(1, 128, H, W)``, not
+        normalised. Reused inside :func:`reuse_dense_passes`."""
+        memo = _last_dense.get()
+        key = _pixels_key(image) if memo is not None else None
+        if key is not None and key in memo:
+            return memo[key]
+        h, w = image.shape[-2:]
+        heatmaps, descriptors = self.net.heatmap_and_dense_descriptors(F.pad(image, (0, -w % 16, 0, -h % 16)))
+        out = heatmaps[..., :h, :w], descriptors[..., :h, :w]
+        if memo is not None:
+            memo.clear()
+            memo[key] = out
+        return out
+
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         """Detect and describe ``image`` ``(1, 3, H, W)``; see the module docstring for the outputs."""
         n = self.conf["max_keypoints"]
-        feats = self.net(
-            image,
-            n=n if n is not None and n > 0 else None,
-            window_size=self.conf["nms_window_size"],
-            score_threshold=self.conf["detection_threshold"],
-            pad_if_not_divisible=True,
-        )[0]
+        heatmaps, descriptors = self.dense(image)
+        keypoints = heatmap_to_keypoints(heatmaps, n=n if n is not None and n > 0 else None,
+                                         window_size=self.conf["nms_window_size"],
+                                         score_threshold=self.conf["detection_threshold"])
+        feats = keypoints[0].merge_with_descriptors(descriptors[0])
         return {
             "keypoints": feats.keypoints.float(),
             "scores": feats.detection_scores.float(),

@@ -4,7 +4,9 @@ Candidate filter (issue 6, item 1): each coarse candidate is rendered at ``filte
 query by PSNR (dB, over all pixels, the query and the render in [0, 1]). SGLoc's threshold is in the units of its
 own renders, so the default here is relative: a candidate is kept when its PSNR is at least ``min_psnr`` *and*
 within ``psnr_margin`` dB of the best candidate's. The best candidate is always kept, so the filter never drops all
-of them.
+of them; and when no kept candidate can be refined, the dropped ones are refined next (``refine_dropped``): on maps
+that render unlike the photos (7-Scenes: 9-13 dB for right and wrong poses alike) the absolute threshold can drop
+the one right candidate.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ class LocalizerConf:
     filter_max_side: int = 128
     min_psnr: float = 10.0  # dB
     psnr_margin: float = 3.0  # dB below the best candidate
+    refine_dropped: bool = True  # when no kept candidate refines, refine the dropped ones (best PSNR first)
     # Refinement budget and selection
     max_refine: int = 5  # refine at most this many kept candidates, best PSNR first (stops at an accepted one)
     accept_inliers: int = 50  # stop refining other candidates once one has this many inliers in its matcher round ...
@@ -72,12 +75,14 @@ class LocalizerConf:
     pnp_icomma_steps: int = 0  # finish pnp with this many icomma steps at the finest icomma level (0: none)
     icomma: IcommaConf = field(default_factory=IcommaConf)
     # Finish with real photos (see :mod:`.photos`): the chosen refined pose re-estimated from the nearest mapping
-    # photos through the 3D points of the map's COLMAP model; pixels of the feature extractor's resolution
+    # photos through the 3D points of the map's COLMAP model; pixels of the feature extractor's resolution but the
+    # RANSAC threshold's
     photos: int = 0  # photos matched (0: off)
     photo_max_angle: float = 60.0  # degrees between the viewing directions of the pose and of a photo
     photo_association_px: float = 0.1  # a photo keypoint takes the 3D point observed this close to it (the
     # model triangulated with these features: the same positions; any other model: only where they coincide)
-    photo_max_error: float = 4.0  # RANSAC threshold
+    photo_max_error: float = 12.0  # RANSAC threshold, pixels of the query as given (hloc's localize_sfm default;
+    # 7-Scenes 640x480: 0.50 cm at 4 px, 0.41 cm at 9 and 16 px: more inliers to the refinement)
     photo_max_change: float = 0.05  # accept the new pose only this close to the render-based one (radians +
     # translation relative to the median depth of its points)
     photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones

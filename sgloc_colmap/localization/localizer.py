@@ -21,6 +21,7 @@ import pycolmap
 
 from .. import logger
 from ..errors import InputError
+from ..features import reuse_dense_passes
 from ..io import as_rigid, matrix_from_rigid, rigid_from_matrix
 from ..mapping import SplatMap
 from ..threads import limit_threads
@@ -113,7 +114,8 @@ class Localizer:
         return [_candidate(c, retrieval.method) for c in retrieval], info
 
     def filter(self, frame: Frame, candidates: list[dict[str, Any]]) -> list[int]:
-        """Score and mark the candidates (``psnr``, ``kept``); return the kept ones' indices, best PSNR first."""
+        """Score and mark the candidates (``psnr``, ``kept``); return all indices, best PSNR first (retrieval order
+        without the filter)."""
         if not self.conf.filter:
             return list(range(len(candidates)))
         small = frame.scaled(self.conf.filter_max_side)
@@ -124,7 +126,7 @@ class Localizer:
             c["psnr"], c["kept"] = float(value), bool(kept)
             if not kept:
                 c["reason"] = f"dropped by the PSNR filter ({value:.1f} dB, best {psnrs.max():.1f} dB)"
-        return [int(i) for i in np.argsort(-psnrs, kind="stable") if keep[i]]
+        return [int(i) for i in np.argsort(-psnrs, kind="stable")]
 
     def refine(self, frame: Frame, candidate: dict[str, Any]) -> None:
         """Refine one candidate in place: ``refined``, ``num_inliers``, ``refined_psnr``, ``final_score``,
@@ -203,7 +205,8 @@ class Localizer:
         Raises:
             InputError: the image does not fit its camera, the camera cannot be undistorted, no coarse candidate.
         """
-        with limit_threads(self.conf.num_threads, self.conf.num_threads):
+        # retrieval and the matcher share the query's DISK pass when they see the same pixels
+        with limit_threads(self.conf.num_threads, self.conf.num_threads), reuse_dense_passes():
             return self._localize(image, camera, coarse)
 
     def _localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None) -> dict:
@@ -248,14 +251,31 @@ class Localizer:
         }
 
     def refine_and_choose(self, frame: Frame, candidates: list[dict[str, Any]], order: list[int]) -> int:
-        """Refine the best kept candidates (``order``), stopping early at a clearly right one; return the chosen
-        index: the best refined candidate, else the first of ``order`` (its coarse pose)."""
+        """Refine the kept candidates of ``order`` (all candidates, best filter score first), stopping early at a
+        clearly right one; when none refines and ``conf.refine_dropped``, the dropped ones next, in the same order.
+        Return the chosen index: the best refined candidate, else the first of ``order`` (its coarse pose)."""
         conf = self.conf
+        kept = [i for i in order if candidates[i]["kept"]]
         if conf.refine == "none":
-            for i in order:
+            for i in kept:
                 c = candidates[i]
                 c.update(refined=c["cam_from_world"], refined_psnr=c["psnr"], final_score=c["psnr"])
             return order[0]
+        self._refine_in_order(frame, candidates, kept)
+        dropped = [i for i in order if not candidates[i]["kept"]]
+        if conf.refine_dropped and dropped and all(candidates[i]["refined"] is None for i in kept):
+            # an absolute PSNR says little where the map renders unlike the photos (all candidates score low)
+            logger.debug(f"localize: no kept candidate refined, refining the {len(dropped)} dropped ones")
+            self._refine_in_order(frame, candidates, dropped)
+        refined = [i for i in order if candidates[i]["refined"] is not None]
+        if not refined:
+            return order[0]
+        return max(refined, key=lambda i: (candidates[i]["final_score"], candidates[i]["refined_psnr"]))
+
+    def _refine_in_order(self, frame: Frame, candidates: list[dict[str, Any]], order: list[int]) -> None:
+        """Refine the first ``conf.max_refine`` candidates of ``order`` until one is accepted (pnp: enough matcher
+        inliers, and a render no worse than the coarse one)."""
+        conf = self.conf
         for rank, i in enumerate(order):
             c = candidates[i]
             if rank >= conf.max_refine:
@@ -269,7 +289,3 @@ class Localizer:
                 for j in order[rank + 1:]:
                     candidates[j]["reason"] = "not refined (an earlier candidate was accepted)"
                 break
-        refined = [i for i in order if candidates[i]["refined"] is not None]
-        if not refined:
-            return order[0]
-        return max(refined, key=lambda i: (candidates[i]["final_score"], candidates[i]["refined_psnr"]))

@@ -202,8 +202,7 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
         return result
     points2D = np.array(list(pairs.values()), dtype=np.float64)
     points3D = np.array([photos.model.points3D[pid].xyz for _, pid in pairs])
-    max_error = conf.photo_max_error * float(query_scale.mean())
-    ret = estimate_pose(points2D, points3D, query.camera, max_error)
+    ret = estimate_pose(points2D, points3D, query.camera, conf.photo_max_error)
     _tick(result.timings, "pnp", start)
     if ret is None:
         result.reason = f"no PnP pose from {len(pairs)} 2D-3D matches"
