@@ -240,7 +240,7 @@ def test_sparse_depth_loss_samples_at_colmap_pixel_centres_and_has_gradients():
     behind = torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64)
     loss = sparse_depth_loss(depth, alpha, torch.cat([points, behind]), K)
     expected = (abs(3.0 - 2.0) / 2.0 + abs(5.5 - 8.0) / 8.0) / 2  # bilinear: 5.0 is halfway between 5 and 6
-    assert float(loss) == pytest.approx(expected, rel=1e-9)
+    assert float(loss.detach()) == pytest.approx(expected, rel=1e-9)
     loss.backward()
     assert depth.grad[:, 2].sum() > 0 and depth.grad[:, 4:6].sum() < 0 and depth.grad[:, 7].abs().sum() == 0
     assert sparse_depth_loss(depth.detach(), alpha, behind, K) is None
