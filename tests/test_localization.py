@@ -223,6 +223,21 @@ def test_localizer_undistorts_and_rescales_queries(room_map, splat_map):
     assert out["success"] and t < 0.01 and r < 0.3
 
 
+def test_frame_keeps_the_query_as_given_beside_its_pinhole_copies():
+    """Renders need pinhole pixels; the photo finish matches the query as given (``raw``), as the photos are."""
+    rng = np.random.default_rng(0)
+    image = rng.random((2 * HEIGHT, 2 * WIDTH, 3), dtype=np.float32)
+    radial = pycolmap.Camera(model="SIMPLE_RADIAL", width=2 * WIDTH, height=2 * HEIGHT,
+                             params=[2 * FOCAL, WIDTH, HEIGHT, -0.05])
+    frame = Frame.from_query(image, radial, max_side=WIDTH)
+    assert frame.camera.model.name == frame.full.camera.model.name == "PINHOLE" and max(frame.size) == WIDTH
+    assert frame.raw.camera.model.name == "SIMPLE_RADIAL" and frame.raw is frame.full.raw
+    np.testing.assert_array_equal(frame.raw.image, image)
+    assert frame.full.size != frame.raw.size  # resampled by the undistortion
+    pinhole = Frame.from_query(image, camera(2 * WIDTH, 2 * HEIGHT), max_side=WIDTH)
+    assert pinhole.raw is pinhole.full and pinhole.full is not pinhole
+
+
 def test_pnp_finished_by_icomma_steps(room_map, splat_map):
     localizer = Localizer(room_map, {"preset": "pnp+icomma", "pnp_icomma_steps": 5})
     image, gt = query(splat_map, 0.7)

@@ -44,7 +44,9 @@ class Frame:
 
     Attributes:
         image: HxWx3 float32 in [0, 1]; camera: PINHOLE pycolmap.Camera of these pixels; K: [3, 3] float64;
-        full: the query at its own (undistorted) resolution, itself unless made smaller by :meth:`from_query`.
+        full: the query at its own (undistorted) resolution, itself unless made smaller by :meth:`from_query`;
+        raw: the query as given, with its own camera model (distorted pixels where it has distortion), for matching
+            real photos, which are not resampled either; ``full`` for a pinhole query.
     """
 
     def __init__(self, image: np.ndarray, camera: pycolmap.Camera):
@@ -53,18 +55,20 @@ class Frame:
         self._features: dict[str, Features] = {}
         self._scaled: dict[int, Frame] = {}
         self._tensor: torch.Tensor | None = None
-        self.full = self
+        self.full = self.raw = self
 
     @classmethod
     def from_query(cls, image: np.ndarray, camera: pycolmap.Camera, max_side: int | None) -> Frame:
         """Undistort a query (any camera model) and downscale it to ``max_side`` (its longer side)."""
-        image, camera = as_pinhole(image, camera)
-        full = cls(image, camera)
-        width, height = scaled_size(camera.width, camera.height, max_side)
+        pinhole_image, pinhole = as_pinhole(image, camera)
+        full = cls(pinhole_image, pinhole)
+        if not is_pinhole(camera):
+            full.raw = cls(np.ascontiguousarray(image, dtype=np.float32), camera)
+        width, height = scaled_size(pinhole.width, pinhole.height, max_side)
         if (width, height) == full.size:
             return full
-        frame = cls(*resize_image(image, camera, width, height))
-        frame.full = full
+        frame = cls(*resize_image(pinhole_image, pinhole, width, height))
+        frame.full, frame.raw = full, full.raw
         return frame
 
     @property

@@ -170,7 +170,7 @@ class Localizer:
         conf = self.conf
         pose = matrix_from_rigid(candidate["refined"] if refined else candidate["cam_from_world"])
         try:
-            result = finish_with_photos(photos, frame.full, pose, conf, conf.min_inliers if refined else
+            result = finish_with_photos(photos, frame.raw, pose, conf, conf.min_inliers if refined else
                                         conf.accept_inliers, conf.photo_max_change if refined else None)
         except InputError as e:  # an unreadable photo: the pose stays as it is
             candidate["photos"] = {"accepted": False, "reason": str(e)}

@@ -11,7 +11,8 @@ photo keypoints that coincide with observations of the model's triangulated poin
 Steps (:func:`finish_with_photos`): the ``conf.photos`` mapping photos nearest to the pose whose viewing
 directions are within ``conf.photo_max_angle``; their features at the feature conf's resolution (cached per photo),
 each keypoint tied to the 3D point observed within ``conf.photo_association_px`` of it; the query (full resolution,
-pinhole) matched with each photo; PnP + LO-RANSAC over the unique (query keypoint, 3D point) pairs. The new pose
+as given: distorted pixels are not resampled, as the photos' are not, and PnP takes its camera model) matched with
+each photo; PnP + LO-RANSAC over the unique (query keypoint, 3D point) pairs. The new pose
 replaces the render-based one when it has ``conf.min_inliers`` inliers and lies within ``conf.photo_max_change``
 of it (radians + translation relative to the scene depth), so a wrong association cannot move a right pose far.
 When no candidate could be refined against the renders, the same step from the best coarse candidates (at most
@@ -166,9 +167,9 @@ class PhotoResult:
 
 def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
                        min_inliers: int, max_change: float | None) -> PhotoResult:
-    """Re-estimate ``cam_from_world`` [4, 4] of the full-resolution pinhole ``query`` from the nearest photos
-    (see the module docstring); the pose is accepted with ``min_inliers`` inliers and, unless ``max_change`` is
-    None, at most that far from ``cam_from_world`` (radians + translation relative to the scene depth)."""
+    """Re-estimate ``cam_from_world`` [4, 4] of the full-resolution ``query`` (any camera model) from the nearest
+    photos (see the module docstring); the pose is accepted with ``min_inliers`` inliers and, unless ``max_change``
+    is None, at most that far from ``cam_from_world`` (radians + translation relative to the scene depth)."""
     result = PhotoResult()
     start = time.perf_counter()
     chosen = photos.nearest(cam_from_world, conf.photos, conf.photo_max_angle)
