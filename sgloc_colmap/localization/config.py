@@ -75,8 +75,8 @@ class LocalizerConf:
     pnp_icomma_steps: int = 0  # finish pnp with this many icomma steps at the finest icomma level (0: none)
     icomma: IcommaConf = field(default_factory=IcommaConf)
     # Finish with real photos (see :mod:`.photos`): the chosen refined pose re-estimated from the nearest mapping
-    # photos through the 3D points of the map's COLMAP model; pixels of the feature extractor's resolution but the
-    # RANSAC threshold's
+    # photos through the 3D points of the map's COLMAP model; pixels of the feature extractor's resolution, except
+    # photo_max_error (the query's own pixels)
     photos: int = 0  # photos matched (0: off)
     photo_max_angle: float = 60.0  # degrees between the viewing directions of the pose and of a photo
     photo_association_px: float = 0.1  # a photo keypoint takes the 3D point observed this close to it (the
