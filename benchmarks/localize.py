@@ -20,8 +20,8 @@ nearest mapping views of the semantic retrieval's top submaps, hloc's pairs_from
 triangulated tracks, pycolmap LO-RANSAC PnP. Its retrieval stage is timed separately.
 
 ``pnp+photos``: pnp, then the photo finish (sgloc_colmap.localization.photos) with the 3 mapping photos nearest to
-the refined pose and the baseline's triangulated model as its 3D points (on the real datasets that is also the
-map's source model).
+the refined pose and the 10 nearest to the coarse candidates (``photo_retrieved``), and the baseline's triangulated
+model as its 3D points (on the real datasets that is also the map's source model).
 
     python benchmarks/localize.py [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
         [--iterations N] [--max-queries N] [--modes pnp pnp+photos none]

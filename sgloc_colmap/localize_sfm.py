@@ -129,8 +129,9 @@ def main(
         refine, topk: override ``conf``'s (default "pnp" and 5); conf: Localizer conf (preset name, dict, ...);
         resume: skip the queries already in ``results``; prepend_camera_name: as hloc;
         save_every: seconds between intermediate writes of the results and logs;
-        photos: override ``conf``'s photo finish (mapping photos matched, 0: off); photos_model, photos_images: the
-            COLMAP model with 3D points and the image folder it uses (default: the map's source, from map.json).
+        photos: override ``conf``'s photo finish (photos nearest to the refined pose, 0: off); photos_model,
+            photos_images: the COLMAP model with 3D points and the image folder it uses (default: the map's source,
+            from map.json).
     Returns:
         The logs dict (also written to ``<results>_logs.pkl``).
     Raises:
@@ -202,7 +203,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topk", type=int, help="coarse candidates per query (default: 5)")
     parser.add_argument("--conf", choices=sorted(confs), help="localizer preset (--refine/--topk override it)")
     parser.add_argument("--photos", type=int, help="finish with this many mapping photos nearest to the refined "
-                        "pose, 2D-3D through the map's COLMAP points (default: the preset's; pnp+photos: 3)")
+                        "pose and the 10 (photo_retrieved) nearest to the coarse candidates, 2D-3D through the map's "
+                        "COLMAP points (default: the preset's; pnp+photos: 3; 0: no finish)")
     parser.add_argument("--photos-model", type=Path, help="COLMAP model with 3D points for --photos, triangulated "
                         "with the localizer's features (default: the map's source model)")
     parser.add_argument("--photos-images", type=Path, help="image folder of --photos-model (default: the map's)")

@@ -351,8 +351,8 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     model_dir, images = photo_model(splat_map, tmp_path)
     image, gt = query(splat_map, 2.5)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
-    localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2}, source_model=model_dir,
-                          source_images=images)
+    localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0},
+                          source_model=model_dir, source_images=images)
     out = localizer.localize(image, camera(), coarse=coarse)
     finish = out["candidates"][out["chosen"]]["photos"]
     assert out["success"] and finish["accepted"] and finish["reason"] is None, finish
@@ -360,7 +360,8 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     assert out["num_inliers"] == finish["num_inliers"] >= localizer.conf.min_inliers
     assert out["inlier_mask"].sum() == out["num_inliers"] and "photos" in out["timings"]
     t, r = errors(matrix_from_rigid(out["cam_from_world"]), gt)
-    assert t < 0.01 and r < 0.3
+    # the photos' keypoints as detected, at 160x120 (1 px = 0.44 deg): within a pixel's worth
+    assert t < 0.02 and r < 0.44
 
     # nothing matches the renders: the photos nearest to the coarse poses are tried, and find nothing either
     noise = np.random.default_rng(1).random((HEIGHT, WIDTH, 3)).astype(np.float32)
@@ -374,6 +375,13 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     backwards = view_pose(0).copy()
     backwards[:3] = np.diag([-1.0, 1.0, -1.0]) @ backwards[:3]  # turned 180 degrees about its y axis
     assert photos.nearest(backwards, 3, 60.0) == []
+    # the nearest to the pose, then those nearest to the coarse poses in turn (first of each, second of each, ...)
+    coarse_poses = [view_pose(5), view_pose(0.1), backwards]
+    names = [im.name for im in photos.choose(view_pose(2.4), coarse_poses, 1, 3, 60.0)]
+    assert names == ["view_02.png", "view_05.png", "view_00.png", "view_04.png"]
+    names = [im.name for im in photos.choose(view_pose(0.1), coarse_poses, 2, 3, 60.0)]
+    assert names == ["view_00.png", "view_01.png", "view_05.png", "view_04.png"]  # retrieved 5, 0, 4: 0 was in
+    assert [im.name for im in photos.choose(view_pose(2.4), coarse_poses, 1, 0, 60.0)] == ["view_02.png"]
     assert extraction_size(3072, 2048, "disk+lightglue") == (1024, 683) == extraction_size(1024, 683, "disk+lightglue")
 
     (images / "view_03.png").unlink()  # a missing photo: logged, the render-based pose stays

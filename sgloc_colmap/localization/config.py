@@ -77,7 +77,9 @@ class LocalizerConf:
     # Finish with real photos (see :mod:`.photos`): the chosen refined pose re-estimated from the nearest mapping
     # photos through the 3D points of the map's COLMAP model; pixels of the feature extractor's resolution, except
     # photo_max_error (the query's own pixels)
-    photos: int = 0  # photos matched (0: off)
+    photos: int = 0  # photos nearest to the refined pose matched (0: no photo finish)
+    photo_retrieved: int = 10  # and this many nearest to the coarse candidates' poses, taken in turn (hloc's
+    # retrieval pairs; 7-Scenes, 20 queries: 3 nearest alone 0.42 cm, with the 10 retrieved 0.36 cm)
     photo_max_angle: float = 60.0  # degrees between the viewing directions of the pose and of a photo
     photo_association_px: float = 0.1  # a photo keypoint takes the 3D point observed this close to it (the
     # model triangulated with these features: the same positions; any other model: only where they coincide)
@@ -107,8 +109,8 @@ class LocalizerConf:
             raise InputError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
         if self.topk < 1 or self.max_refine < 1 or self.pnp_iterations < 1:
             raise InputError("topk, max_refine and pnp_iterations must be >= 1")
-        if self.photos < 0:
-            raise InputError(f"photos must be >= 0, got {self.photos}")
+        if self.photos < 0 or self.photo_retrieved < 0:
+            raise InputError(f"photos and photo_retrieved must be >= 0, got {self.photos}, {self.photo_retrieved}")
         if (self.max_side is not None and self.max_side < 16) or self.filter_max_side < 16:
             raise InputError("max_side and filter_max_side must be >= 16 pixels")
         if not 0.0 <= self.icomma.lambda_match <= 1.0:

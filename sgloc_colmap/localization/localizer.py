@@ -159,10 +159,12 @@ class Localizer:
         candidate.update(refined=rigid_from_matrix(pose), refined_psnr=refined_psnr)
         candidate["final_score"] = float(candidate["match_inliers"]) if conf.refine == "pnp" else refined_psnr
 
-    def finish(self, frame: Frame, candidate: dict[str, Any], refined: bool) -> bool:
+    def finish(self, frame: Frame, candidate: dict[str, Any], refined: bool,
+               coarse_poses: Sequence[np.ndarray] = ()) -> bool:
         """The photo finish (:mod:`.photos`) of a candidate from its refined pose, or from its coarse pose when
-        ``refined`` is False; sets ``photos`` (its log) and, when the new pose is accepted, ``refined``,
-        ``num_inliers`` and ``inlier_mask``, in place. Returns whether it was accepted."""
+        ``refined`` is False, with the photos nearest to it and to ``coarse_poses`` [4, 4] (all candidates'); sets
+        ``photos`` (its log) and, when the new pose is accepted, ``refined``, ``num_inliers`` and ``inlier_mask``,
+        in place. Returns whether it was accepted."""
         photos = self.reference_photos
         if isinstance(photos, str):
             candidate["photos"] = {"accepted": False, "reason": photos}
@@ -171,7 +173,8 @@ class Localizer:
         pose = matrix_from_rigid(candidate["refined"] if refined else candidate["cam_from_world"])
         try:
             result = finish_with_photos(photos, frame.raw, pose, conf, conf.min_inliers if refined else
-                                        conf.accept_inliers, conf.photo_max_change if refined else None)
+                                        conf.accept_inliers, conf.photo_max_change if refined else None,
+                                        coarse_poses)
         except InputError as e:  # an unreadable photo: the pose stays as it is
             candidate["photos"] = {"accepted": False, "reason": str(e)}
             return False
@@ -230,11 +233,12 @@ class Localizer:
         success = best["refined"] is not None
         if self.conf.photos and self.conf.refine != "none":
             finish_start = time.perf_counter()
+            coarse_poses = [matrix_from_rigid(c["cam_from_world"]) for c in candidates]  # in retrieval order
             if success:
-                self.finish(frame, best, refined=True)
+                self.finish(frame, best, True, coarse_poses)
             else:  # as hloc: the photos nearest to the best coarse poses
                 for i in order[: self.conf.photo_fallbacks]:
-                    if self.finish(frame, candidates[i], refined=False):
+                    if self.finish(frame, candidates[i], False, coarse_poses):
                         chosen, best, success = i, candidates[i], True
                         break
             timings["photos"] = time.perf_counter() - finish_start

@@ -8,11 +8,16 @@ queries, its renders hold less detail than the photos; both bound the pose. Once
 pixels, the photos taken nearest to it are the images to match (as hloc matches the retrieved ones), and the
 photo keypoints that coincide with observations of the model's triangulated points give exact 2D-3D matches.
 
-Steps (:func:`finish_with_photos`): the ``conf.photos`` mapping photos nearest to the pose whose viewing
-directions are within ``conf.photo_max_angle``; their features at the feature conf's resolution (cached per photo),
-each keypoint tied to the 3D point observed within ``conf.photo_association_px`` of it; the query (full resolution,
-as given: distorted pixels are not resampled, as the photos' are not, and PnP takes its camera model) matched with
-each photo; PnP + LO-RANSAC over the unique (query keypoint, 3D point) pairs. The new pose
+Steps (:func:`finish_with_photos`): the photos (:meth:`ReferencePhotos.choose`): the ``conf.photos`` mapping photos
+nearest to the pose and the ``conf.photo_retrieved`` nearest to the coarse candidates' poses (the images hloc's
+retrieval pairs give it: where the refined pose has moved away from the mapping path, the nearest photos all lie
+on one side of it, and the retrieved ones see the scene from elsewhere too), each with a viewing direction within
+``conf.photo_max_angle``; their features at the feature conf's resolution (cached per photo), each keypoint tied to
+the 3D point observed within ``conf.photo_association_px`` of it; the query (full resolution, as given: distorted
+pixels are not resampled, as the photos' are not, and PnP takes its camera model) matched with each photo; PnP +
+LO-RANSAC over the unique (query keypoint, 3D point) pairs. The query keypoints are used as detected: the photos
+are seen from other viewpoints, and a translation-only tracker (the render rounds' sub-pixel step) is biased by the
+perspective change between them (demo, exact ground truth: 0.46 cm with it, 0.25 cm without). The new pose
 replaces the render-based one when it has ``conf.min_inliers`` inliers and lies within ``conf.photo_max_change``
 of it (radians + translation relative to the scene depth), so a wrong association cannot move a right pose far.
 When no candidate could be refined against the renders, the same step from the best coarse candidates (at most
@@ -26,8 +31,10 @@ Pixel convention: COLMAP (top-left pixel centre at (0.5, 0.5)), full-resolution 
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,11 +45,11 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ..features import Features, extract, match_features, resolve_conf
-from ..io import load_image, load_reconstruction, matrix_from_rigid, resize_image, scaled_size
+from ..io import load_image, load_reconstruction, matrix_from_rigid, scaled_size
 from .config import LocalizerConf
 from .frame import Frame
 from .geometry import pose_change
-from .pnp import _tick, estimate_pose, subpixel
+from .pnp import estimate_pose, tick
 
 
 def associate_points3D(keypoints: np.ndarray, image: pycolmap.Image, tolerance: float) -> np.ndarray:
@@ -66,12 +73,11 @@ def extraction_size(width: int, height: int, conf: str | dict[str, Any]) -> tupl
 
 @dataclass
 class PhotoFeatures:
-    """Features of one mapping photo (full-resolution pixels), the 3D point at each keypoint (``[N]``, -1: none)
-    and the photo as the extractor saw it (HxWx3 float32, for sub-pixel tracking)."""
+    """Features of one mapping photo (full-resolution pixels) and the 3D point at each keypoint (``[N]``, -1:
+    none)."""
 
     features: Features
     point3D_ids: np.ndarray
-    image: np.ndarray
 
 
 class ReferencePhotos:
@@ -117,6 +123,19 @@ class ReferencePhotos:
         order = [i for i in np.argsort(distance, kind="stable")[:count] if np.isfinite(distance[i])]
         return [self.images[i] for i in order]
 
+    def choose(self, cam_from_world: np.ndarray, coarse_poses: Sequence[np.ndarray], count: int, retrieved: int,
+               max_angle: float) -> list[pycolmap.Image]:
+        """The ``count`` photos :meth:`nearest` to ``cam_from_world`` [4, 4], and the first ``retrieved`` distinct
+        photos nearest to the ``coarse_poses`` [4, 4] taken in turn (each pose's nearest, then each one's second
+        nearest, ...: hloc's retrieval pairs when the poses are those of retrieved images), without repeats."""
+        chosen = {im.name: im for im in self.nearest(cam_from_world, count, max_angle)}
+        queues = [self.nearest(pose, retrieved, max_angle) for pose in coarse_poses] if retrieved else []
+        in_turn = dict.fromkeys(im.name for im in itertools.chain(*itertools.zip_longest(*queues)) if im is not None)
+        by_name = {im.name: im for queue in queues for im in queue}
+        for name in list(in_turn)[:retrieved]:
+            chosen.setdefault(name, by_name[name])
+        return list(chosen.values())
+
     def features(self, image: pycolmap.Image, conf: str | dict[str, Any], tolerance_px: float) -> PhotoFeatures:
         """Features of a photo with ``conf`` and their 3D points (``tolerance_px`` in pixels of the extractor's
         resolution); computed once per photo and conf.
@@ -128,18 +147,10 @@ class ReferencePhotos:
         if key not in self._features:
             pixels, _ = load_image(self.image_dir / image.name, image.camera)
             feats = extract(pixels, conf)
-            seen = resize_image(pixels, None, *extraction_size(image.camera.width, image.camera.height, conf))[0]
-            scale = image.camera.width / seen.shape[1]
+            scale = image.camera.width / extraction_size(image.camera.width, image.camera.height, conf)[0]
             ids = associate_points3D(feats.keypoints, image, tolerance_px * scale)
-            self._features[key] = PhotoFeatures(feats, ids, seen)
+            self._features[key] = PhotoFeatures(feats, ids)
         return self._features[key]
-
-
-def _common_size(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Both images zero-padded at the bottom and right to the same size (OpenCV's tracker needs it; pixel
-    coordinates do not change)."""
-    height, width = max(a.shape[0], b.shape[0]), max(a.shape[1], b.shape[1])
-    return tuple(np.pad(x, ((0, height - x.shape[0]), (0, width - x.shape[1]), (0, 0))) for x in (a, b))
 
 
 @dataclass
@@ -166,45 +177,37 @@ class PhotoResult:
 
 
 def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
-                       min_inliers: int, max_change: float | None) -> PhotoResult:
-    """Re-estimate ``cam_from_world`` [4, 4] of the full-resolution ``query`` (any camera model) from the nearest
-    photos (see the module docstring); the pose is accepted with ``min_inliers`` inliers and, unless ``max_change``
-    is None, at most that far from ``cam_from_world`` (radians + translation relative to the scene depth)."""
+                       min_inliers: int, max_change: float | None,
+                       coarse_poses: Sequence[np.ndarray] = ()) -> PhotoResult:
+    """Re-estimate ``cam_from_world`` [4, 4] of the full-resolution ``query`` (any camera model) from the photos
+    nearest to it and to ``coarse_poses`` [4, 4] (see the module docstring); the pose is accepted with
+    ``min_inliers`` inliers and, unless ``max_change`` is None, at most that far from ``cam_from_world`` (radians +
+    translation relative to the scene depth)."""
     result = PhotoResult()
     start = time.perf_counter()
-    chosen = photos.nearest(cam_from_world, conf.photos, conf.photo_max_angle)
+    chosen = photos.choose(cam_from_world, coarse_poses, conf.photos, conf.photo_retrieved, conf.photo_max_angle)
     result.photos = [im.name for im in chosen]
     if not chosen:
-        result.reason = f"no mapping photo looks within {conf.photo_max_angle} deg of the pose"
+        result.reason = f"no mapping photo looks within {conf.photo_max_angle} deg of the poses"
         return result
     query_features = query.features(conf.features)
-    seen = query.scaled(max(extraction_size(*query.size, conf.features)))  # the query as the extractor saw it
-    query_scale = np.array(query.size) / np.array(seen.size)
-    start = _tick(result.timings, "extract", start)
-    pairs: dict[tuple[int, int], np.ndarray] = {}  # (query keypoint, 3D point) -> query pixel
+    start = tick(result.timings, "extract", start)
+    pairs: dict[tuple[int, int], None] = {}  # unique (query keypoint, 3D point), in the order found
     for image in chosen:
         ref = photos.features(image, conf.features, conf.photo_association_px)
         matches, _ = match_features(query_features, ref.features, conf.features)
         result.num_matches += len(matches)
-        matches = matches[ref.point3D_ids[matches[:, 1]] >= 0] if len(matches) else matches
-        points = query_features.keypoints[matches[:, 0]].astype(np.float64)
-        if conf.subpixel_px > 0 and len(matches):
-            # the photo's keypoints are where its 3D points were observed: find them in the query to sub-pixel
-            photo_scale = np.array([image.camera.width, image.camera.height]) / ref.image.shape[1::-1]
-            photo_image, query_image = _common_size(ref.image, seen.image)
-            points = subpixel(photo_image, query_image, ref.features.keypoints[matches[:, 1]] / photo_scale,
-                              points / query_scale, conf.subpixel_px) * query_scale
-        for (q, r), xy in zip(matches.tolist(), points):
-            pairs.setdefault((q, int(ref.point3D_ids[r])), xy)
-    start = _tick(result.timings, "match", start)  # with each photo's extraction on its first use
+        matches = matches[ref.point3D_ids[matches[:, 1]] >= 0]
+        pairs.update(dict.fromkeys(zip(matches[:, 0].tolist(), ref.point3D_ids[matches[:, 1]].tolist())))
+    start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
     result.num_points = len(pairs)
     if len(pairs) < max(min_inliers, 4):
         result.reason = f"{len(pairs)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
         return result
-    points2D = np.array(list(pairs.values()), dtype=np.float64)
+    points2D = query_features.keypoints[[q for q, _ in pairs]].astype(np.float64)
     points3D = np.array([photos.model.points3D[pid].xyz for _, pid in pairs])
     ret = estimate_pose(points2D, points3D, query.camera, conf.photo_max_error)
-    _tick(result.timings, "pnp", start)
+    tick(result.timings, "pnp", start)
     if ret is None:
         result.reason = f"no PnP pose from {len(pairs)} 2D-3D matches"
         return result

@@ -64,7 +64,8 @@ class PnPResult:
         return self.reason is None
 
 
-def _tick(timings: dict[str, float], key: str, start: float) -> float:
+def tick(timings: dict[str, float], key: str, start: float) -> float:
+    """Add the seconds since ``start`` to ``timings[key]`` (steps that run several times add up); return now."""
     now = time.perf_counter()
     timings[key] = timings.get(key, 0.0) + now - start
     return now
@@ -117,18 +118,18 @@ def correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarra
     """Render at ``cam_from_world`` [4, 4], match the render with the query and lift the render's keypoints."""
     start = time.perf_counter()
     render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend)
-    start = _tick(timings, "render", start)
+    start = tick(timings, "render", start)
     features = conf.feature_conf
     query_features = frame.features(features)
     render_features = extract(render["rgb"], features)
-    start = _tick(timings, "extract", start)
+    start = tick(timings, "extract", start)
     matches, _ = match_features(query_features, render_features, features)
-    start = _tick(timings, "match", start)
+    start = tick(timings, "match", start)
     render_points = render_features.keypoints[matches[:, 1]].astype(np.float64)
     query_points = query_features.keypoints[matches[:, 0]].astype(np.float64)
     if conf.subpixel_px > 0 and len(matches):
         query_points = subpixel(render["rgb"], frame.image, render_points, query_points, conf.subpixel_px)
-        _tick(timings, "subpixel", start)
+        tick(timings, "subpixel", start)
     return _lifted(render, render_points, query_points, frame, cam_from_world, conf, len(matches))
 
 
@@ -138,19 +139,19 @@ def tracked_correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: n
     by pyramidal Lucas-Kanade and keep the tracks that come back within ``conf.track_consistency_px``."""
     start = time.perf_counter()
     render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend)
-    start = _tick(timings, "render", start)
+    start = tick(timings, "render", start)
     source, target = _gray(render["rgb"]), _gray(frame.image)
     mask = (render["alpha"] >= conf.min_alpha).astype(np.uint8)
     corners = cv2.goodFeaturesToTrack(source, maxCorners=conf.track_points, qualityLevel=0.01, minDistance=4,
                                       mask=mask)
     if corners is None:
-        _tick(timings, "track", start)
+        tick(timings, "track", start)
         return Correspondences(np.zeros((0, 2)), np.zeros((0, 3)), 0, 1.0)
     points = corners.reshape(-1, 2).astype(np.float64) + 0.5
     tracked, ok = _lucas_kanade(source, target, points, points, levels=3)
     back, ok_back = _lucas_kanade(target, source, tracked, points, levels=1)
     ok &= ok_back & (np.linalg.norm(back - points, axis=1) <= conf.track_consistency_px)
-    _tick(timings, "track", start)
+    tick(timings, "track", start)
     return _lifted(render, points[ok], tracked[ok], frame, cam_from_world, conf, int(len(points)))
 
 
@@ -186,7 +187,7 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
         ret = None
         if len(corr.points2D) >= 4:
             ret = estimate_pose(corr.points2D, corr.points3D, frame.camera, conf.pnp_max_error)
-        _tick(result.timings, "pnp", start)
+        tick(result.timings, "pnp", start)
         num_inliers = 0 if ret is None else int(ret["num_inliers"])
         if matched and num_inliers < conf.min_inliers:
             break
