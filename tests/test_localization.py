@@ -382,6 +382,16 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     names = [im.name for im in photos.choose(view_pose(0.1), coarse_poses, 2, 3, 60.0)]
     assert names == ["view_00.png", "view_01.png", "view_05.png", "view_04.png"]  # retrieved 5, 0, 4: 0 was in
     assert [im.name for im in photos.choose(view_pose(2.4), coarse_poses, 1, 0, 60.0)] == ["view_02.png"]
+    # the feature cache keeps the most recently used photos only
+    photos = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, max_cached=2)
+    first, second, third = sorted(photos.images, key=lambda im: im.name)[:3]
+    kept = photos.features(first, "disk+lightglue", 0.1)
+    assert len(kept.features) and (kept.point3D_ids >= 0).mean() > 0.9  # keypoints where the model observed them
+    dropped = photos.features(second, "disk+lightglue", 0.1)
+    assert photos.features(first, "disk+lightglue", 0.1) is kept  # used again: now the most recent
+    photos.features(third, "disk+lightglue", 0.1)  # drops the second
+    assert photos.features(first, "disk+lightglue", 0.1) is kept
+    assert photos.features(second, "disk+lightglue", 0.1) is not dropped  # extracted again
     assert extraction_size(3072, 2048, "disk+lightglue") == (1024, 683) == extraction_size(1024, 683, "disk+lightglue")
 
     (images / "view_03.png").unlink()  # a missing photo: logged, the render-based pose stays

@@ -34,6 +34,7 @@ from __future__ import annotations
 import itertools
 import json
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -85,12 +86,15 @@ class ReferencePhotos:
 
     Args:
         model: COLMAP model with 3D points and their observations; image_dir: its images;
-        names: the photos to use (default: every registered image of the model).
+        names: the photos to use (default: every registered image of the model);
+        max_cached: features of at most this many photos are kept in memory, the least recently used dropped first
+            (DISK: ~1 MB per photo; a batch's queries mostly reuse the photos of their neighbours).
     Raises:
         InputError: the model has no 3D points, or none of ``names`` is registered in it.
     """
 
-    def __init__(self, model: pycolmap.Reconstruction, image_dir: str | Path, names: set[str] | None = None):
+    def __init__(self, model: pycolmap.Reconstruction, image_dir: str | Path, names: set[str] | None = None,
+                 max_cached: int = 512):
         if model.num_points3D() == 0:
             raise InputError("the map's COLMAP model has no 3D points to finish with photos")
         self.model, self.image_dir = model, Path(image_dir)
@@ -99,7 +103,8 @@ class ReferencePhotos:
             raise InputError("none of the map's images is registered in its COLMAP model")
         self.centers = np.stack([im.projection_center() for im in self.images])
         self.directions = np.stack([im.viewing_direction() for im in self.images])
-        self._features: dict[tuple[str, str], PhotoFeatures] = {}
+        self._features: OrderedDict[tuple[str, str], PhotoFeatures] = OrderedDict()
+        self.max_cached = max_cached
 
     @classmethod
     def from_source(cls, info: dict[str, Any], names: set[str], model: str | Path | None = None,
@@ -138,19 +143,23 @@ class ReferencePhotos:
 
     def features(self, image: pycolmap.Image, conf: str | dict[str, Any], tolerance_px: float) -> PhotoFeatures:
         """Features of a photo with ``conf`` and their 3D points (``tolerance_px`` in pixels of the extractor's
-        resolution); computed once per photo and conf.
+        resolution); computed once per photo and conf while cached (``max_cached``).
 
         Raises:
             InputError: the photo is missing, unreadable or of another size than its camera.
         """
         key = (image.name, json.dumps(conf, sort_keys=True))
-        if key not in self._features:
-            pixels, _ = load_image(self.image_dir / image.name, image.camera)
-            feats = extract(pixels, conf)
-            scale = image.camera.width / extraction_size(image.camera.width, image.camera.height, conf)[0]
-            ids = associate_points3D(feats.keypoints, image, tolerance_px * scale)
-            self._features[key] = PhotoFeatures(feats, ids)
-        return self._features[key]
+        if key in self._features:
+            self._features.move_to_end(key)
+            return self._features[key]
+        pixels, _ = load_image(self.image_dir / image.name, image.camera)
+        feats = extract(pixels, conf)
+        scale = image.camera.width / extraction_size(image.camera.width, image.camera.height, conf)[0]
+        self._features[key] = out = PhotoFeatures(feats, associate_points3D(feats.keypoints, image,
+                                                                            tolerance_px * scale))
+        while len(self._features) > self.max_cached:
+            self._features.popitem(last=False)
+        return out
 
 
 @dataclass
