@@ -392,6 +392,27 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     photos.features(third, "disk+lightglue", 0.1)  # drops the second
     assert photos.features(first, "disk+lightglue", 0.1) is kept
     assert photos.features(second, "disk+lightglue", 0.1) is not dropped  # extracted again
+
+    # the disk cache: another instance reads the features back instead of extracting them
+    import sgloc_colmap.localization.photos as photos_module
+
+    cache = tmp_path / "photo_cache"
+    extracted = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
+        first, "disk+lightglue", 0.1)
+    assert len(list(cache.glob("*.npz"))) == 1
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(photos_module, "extract", lambda *a, **k: pytest.fail("extracted despite the cache"))
+        again = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
+            first, "disk+lightglue", 0.1)
+    for name in ("keypoints", "scores", "descriptors"):
+        np.testing.assert_array_equal(getattr(again.features, name), getattr(extracted.features, name))
+    assert again.features.image_size == extracted.features.image_size
+    assert again.features.extractor == extracted.features.extractor == "disk"
+    np.testing.assert_array_equal(again.point3D_ids, extracted.point3D_ids)
+    next(cache.glob("*.npz")).write_bytes(b"damaged")  # a damaged entry is extracted again
+    repaired = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
+        first, "disk+lightglue", 0.1)
+    np.testing.assert_array_equal(repaired.features.keypoints, extracted.features.keypoints)
     assert extraction_size(3072, 2048, "disk+lightglue") == (1024, 683) == extraction_size(1024, 683, "disk+lightglue")
 
     (images / "view_03.png").unlink()  # a missing photo: logged, the render-based pose stays

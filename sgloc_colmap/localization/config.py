@@ -88,6 +88,7 @@ class LocalizerConf:
     photo_max_change: float = 0.05  # accept the new pose only this close to the render-based one (radians +
     # translation relative to the median depth of its points)
     photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones
+    photo_disk_cache: bool = True  # keep the photos' features in MAP_DIR/cache/photo_features/ across runs
     # Execution
     device: str = "cpu"
     backend: str | None = None  # renderer backend (None: sgloc_colmap.render's automatic choice)

@@ -96,7 +96,8 @@ class Localizer:
         """The mapping photos for the photo finish, or why there are none (loaded on first use)."""
         names = {im.name for im in self.map.reference.images.values()}
         try:
-            return ReferencePhotos.from_source(self.map.info, names, *self.source)
+            cache = self.map_dir / "cache" / "photo_features" if self.conf.photo_disk_cache else None
+            return ReferencePhotos.from_source(self.map.info, names, *self.source, cache_dir=cache)
         except InputError as e:
             logger.warning(f"localize: no photo finish ({e})")
             return str(e)

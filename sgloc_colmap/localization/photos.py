@@ -31,9 +31,12 @@ Pixel convention: COLMAP (top-left pixel centre at (0.5, 0.5)), full-resolution 
 
 from __future__ import annotations
 
+import hashlib
+import io as _io
 import itertools
 import json
 import time
+import zipfile
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -44,9 +47,10 @@ import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
 
+from .. import logger
 from ..errors import InputError
 from ..features import Features, extract, match_features, resolve_conf
-from ..io import load_image, load_reconstruction, matrix_from_rigid, scaled_size
+from ..io import atomic_write, load_image, load_reconstruction, matrix_from_rigid, scaled_size
 from .config import LocalizerConf
 from .frame import Frame
 from .geometry import pose_change
@@ -88,13 +92,16 @@ class ReferencePhotos:
         model: COLMAP model with 3D points and their observations; image_dir: its images;
         names: the photos to use (default: every registered image of the model);
         max_cached: features of at most this many photos are kept in memory, the least recently used dropped first
-            (DISK: ~1 MB per photo; a batch's queries mostly reuse the photos of their neighbours).
+            (DISK: ~1 MB per photo; a batch's queries mostly reuse the photos of their neighbours);
+        cache_dir: folder where each photo's features are also stored on disk (one ``.npz`` per photo, conf and
+            file version, as hloc keeps its reference features), so another run or ``--resume`` does not extract
+            them again; None: memory only.
     Raises:
         InputError: the model has no 3D points, or none of ``names`` is registered in it.
     """
 
     def __init__(self, model: pycolmap.Reconstruction, image_dir: str | Path, names: set[str] | None = None,
-                 max_cached: int = 512):
+                 max_cached: int = 512, cache_dir: str | Path | None = None):
         if model.num_points3D() == 0:
             raise InputError("the map's COLMAP model has no 3D points to finish with photos")
         self.model, self.image_dir = model, Path(image_dir)
@@ -104,11 +111,11 @@ class ReferencePhotos:
         self.centers = np.stack([im.projection_center() for im in self.images])
         self.directions = np.stack([im.viewing_direction() for im in self.images])
         self._features: OrderedDict[tuple[str, str], PhotoFeatures] = OrderedDict()
-        self.max_cached = max_cached
+        self.max_cached, self.cache_dir = max_cached, None if cache_dir is None else Path(cache_dir)
 
     @classmethod
     def from_source(cls, info: dict[str, Any], names: set[str], model: str | Path | None = None,
-                    image_dir: str | Path | None = None) -> ReferencePhotos:
+                    image_dir: str | Path | None = None, cache_dir: str | Path | None = None) -> ReferencePhotos:
         """The photos of a map from its ``map.json`` ``info`` (``source``), or from the given model and folder."""
         source = info.get("source", {})
         model, image_dir = model or source.get("colmap"), image_dir or source.get("images")
@@ -116,7 +123,7 @@ class ReferencePhotos:
             raise InputError("the map does not record its source COLMAP model and images")
         if not Path(image_dir).is_dir():
             raise InputError("the map's source image folder is missing", Path(image_dir))
-        return cls(load_reconstruction(model), image_dir, names)
+        return cls(load_reconstruction(model), image_dir, names, cache_dir=cache_dir)
 
     def nearest(self, cam_from_world: np.ndarray, count: int, max_angle: float) -> list[pycolmap.Image]:
         """Up to ``count`` photos nearest to the camera of ``cam_from_world`` [4, 4] (by centre), among those
@@ -152,14 +159,45 @@ class ReferencePhotos:
         if key in self._features:
             self._features.move_to_end(key)
             return self._features[key]
-        pixels, _ = load_image(self.image_dir / image.name, image.camera)
-        feats = extract(pixels, conf)
+        feats = self._extract(image, conf)
         scale = image.camera.width / extraction_size(image.camera.width, image.camera.height, conf)[0]
         self._features[key] = out = PhotoFeatures(feats, associate_points3D(feats.keypoints, image,
                                                                             tolerance_px * scale))
         while len(self._features) > self.max_cached:
             self._features.popitem(last=False)
         return out
+
+    def _extract(self, image: pycolmap.Image, conf: str | dict[str, Any]) -> Features:
+        """The photo's features from the disk cache, else extracted (and stored there)."""
+        path = self.image_dir / image.name
+        cached = None
+        if self.cache_dir is not None and path.is_file():
+            stat = path.stat()  # a replaced photo gets another file
+            key = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, conf], sort_keys=True)
+            cached = self.cache_dir / f"{hashlib.blake2b(key.encode(), digest_size=16).hexdigest()}.npz"
+            if cached.is_file():
+                try:
+                    with np.load(cached) as f:
+                        return Features(
+                            f["keypoints"], f["scores"], f["descriptors"], tuple(f["image_size"].tolist()),
+                            scales=f["scales"] if "scales" in f.files else None,
+                            oris=f["oris"] if "oris" in f.files else None, extractor=str(f["extractor"]) or None)
+                except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # damaged: extract again
+                    logger.debug(f"photo features cache: {cached} unreadable ({e}), extracting again")
+        pixels, _ = load_image(path, image.camera)
+        feats = extract(pixels, conf)
+        if cached is not None:
+            arrays = {"scales": feats.scales, "oris": feats.oris}  # SIFT only
+            buffer = _io.BytesIO()
+            np.savez(buffer, keypoints=feats.keypoints, scores=feats.scores, descriptors=feats.descriptors,
+                     image_size=np.array(feats.image_size), extractor=np.array(feats.extractor or ""),
+                     **{k: v for k, v in arrays.items() if v is not None})
+            try:
+                atomic_write(cached, buffer.getvalue())
+            except OSError as e:  # a read-only map: memory only
+                logger.warning(f"photo features cache: cannot write {cached} ({e}); not caching on disk")
+                self.cache_dir = None
+        return feats
 
 
 @dataclass
