@@ -1,5 +1,5 @@
-"""``photos`` finish: the refined pose re-estimated from the real mapping photos nearest to it, through the 3D points
-of the map's COLMAP model.
+"""``photos`` finish: the refined pose re-estimated from the real mapping photos nearest to it and to the coarse
+candidates, through the 3D points of the map's COLMAP model.
 
 Why: the render-based rounds lift keypoints with the map's rendered depth and find them in renders made at the
 map's training resolution. Where the map is built from few views, its depth between the COLMAP points is off by
