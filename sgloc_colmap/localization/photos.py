@@ -142,10 +142,12 @@ class ReferencePhotos:
         nearest, ...: hloc's retrieval pairs when the poses are those of retrieved images), without repeats."""
         chosen = {im.name: im for im in self.nearest(cam_from_world, count, max_angle)}
         queues = [self.nearest(pose, retrieved, max_angle) for pose in coarse_poses] if retrieved else []
-        in_turn = dict.fromkeys(im.name for im in itertools.chain(*itertools.zip_longest(*queues)) if im is not None)
-        by_name = {im.name: im for queue in queues for im in queue}
-        for name in list(in_turn)[:retrieved]:
-            chosen.setdefault(name, by_name[name])
+        in_turn: dict[str, pycolmap.Image] = {}
+        for im in itertools.chain(*itertools.zip_longest(*queues)):
+            if im is not None:
+                in_turn.setdefault(im.name, im)
+        for im in list(in_turn.values())[:retrieved]:
+            chosen.setdefault(im.name, im)
         return list(chosen.values())
 
     def features(self, image: pycolmap.Image, conf: str | dict[str, Any], tolerance_px: float) -> PhotoFeatures:
@@ -244,8 +246,9 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
         ref = photos.features(image, conf.features, conf.photo_association_px)
         matches, _ = match_features(query_features, ref.features, conf.features)
         result.num_matches += len(matches)
-        matches = matches[ref.point3D_ids[matches[:, 1]] >= 0]
-        pairs.update(dict.fromkeys(zip(matches[:, 0].tolist(), ref.point3D_ids[matches[:, 1]].tolist())))
+        point_ids = ref.point3D_ids[matches[:, 1]]
+        tied = point_ids >= 0
+        pairs.update(dict.fromkeys(zip(matches[tied, 0].tolist(), point_ids[tied].tolist())))
     start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
     result.num_points = len(pairs)
     if len(pairs) < max(min_inliers, 4):
