@@ -146,9 +146,15 @@ def test_missing_weights_give_clear_errors(monkeypatch, tmp_path):
 
 def test_weights_dir_override_is_used(monkeypatch, tmp_path):
     (tmp_path / "disk-depth-save.pth").symlink_to(weights.weight_path("disk-depth-save.pth"))
+    installed = weights.weights_version()
     monkeypatch.setenv(weights.WEIGHTS_ENV_VAR, str(tmp_path))
     assert weights.weight_path("disk-depth-save.pth") == tmp_path / "disk-depth-save.pth"
     DiskExtractor(DiskExtractor.defaults)
+    # other weight files, another version (features cached on disk are keyed by it)
+    assert weights.weights_version() != installed and weights.weights_version() == weights.weights_version()
+    monkeypatch.delenv(weights.WEIGHTS_ENV_VAR)
+    monkeypatch.setattr(weights, "find_spec", lambda name: None)
+    assert weights.weights_version() == "none"
 
 
 def test_weights_load_strictly(monkeypatch):

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -399,7 +401,9 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     cache = tmp_path / "photo_cache"
     extracted = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
         first, "disk+lightglue", 0.1)
-    assert len(list(cache.glob("*.npz"))) == 1
+    (entry,) = cache.rglob("*.npz")
+    assert entry.relative_to(cache).parts[1:] == (f"{first.name}.npz",)
+    assert json.loads((entry.parent / "conf.json").read_text()) == "disk+lightglue"  # which conf the folder holds
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(photos_module, "extract", lambda *a, **k: pytest.fail("extracted despite the cache"))
         again = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
@@ -409,10 +413,24 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     assert again.features.image_size == extracted.features.image_size
     assert again.features.extractor == extracted.features.extractor == "disk"
     np.testing.assert_array_equal(again.point3D_ids, extracted.point3D_ids)
-    next(cache.glob("*.npz")).write_bytes(b"damaged")  # a damaged entry is extracted again
+    entry.write_bytes(b"damaged")  # a damaged entry is extracted again
     repaired = ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
         first, "disk+lightglue", 0.1)
     np.testing.assert_array_equal(repaired.features.keypoints, extracted.features.keypoints)
+    # a stale entry (the photo replaced, or other weights installed) is extracted again and overwritten in place
+    calls = []
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(photos_module, "extract", lambda *a, **k: calls.append(1) or extracted.features)
+        photo = images / first.name
+        os.utime(photo, ns=(photo.stat().st_atime_ns, photo.stat().st_mtime_ns + 10**9))
+        ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
+            first, "disk+lightglue", 0.1)
+        patch.setattr(photos_module, "weights_version", lambda: "another release")
+        ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
+            first, "disk+lightglue", 0.1)
+        ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
+            first, "disk+lightglue", 0.1)  # now current
+    assert len(calls) == 2 and list(cache.rglob("*.npz")) == [entry]
     assert extraction_size(3072, 2048, "disk+lightglue") == (1024, 683) == extraction_size(1024, 683, "disk+lightglue")
 
     (images / "view_03.png").unlink()  # a missing photo: logged, the render-based pose stays

@@ -14,7 +14,7 @@ from __future__ import annotations
 from .api import Features, clear_cache, extract, match, match_features
 from .conf import DEFAULT_CONF, confs, resolve_conf
 from .extractors import reuse_dense_passes
-from .weights import MissingWeightsError
+from .weights import MissingWeightsError, weights_version
 
 __all__ = [
     "DEFAULT_CONF",
@@ -27,4 +27,5 @@ __all__ = [
     "match_features",
     "resolve_conf",
     "reuse_dense_passes",
+    "weights_version",
 ]

@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 
 from .. import logger
 from ..errors import InputError
-from ..features import Features, extract, match_features, resolve_conf
+from ..features import Features, extract, match_features, resolve_conf, weights_version
 from ..io import atomic_write, load_image, load_reconstruction, matrix_from_rigid, scaled_size
 from .config import LocalizerConf
 from .frame import Frame
@@ -93,9 +93,10 @@ class ReferencePhotos:
         names: the photos to use (default: every registered image of the model);
         max_cached: features of at most this many photos are kept in memory, the least recently used dropped first
             (DISK: ~1 MB per photo; a batch's queries mostly reuse the photos of their neighbours);
-        cache_dir: folder where each photo's features are also stored on disk (one ``.npz`` per photo, conf and
-            file version, as hloc keeps its reference features), so another run or ``--resume`` does not extract
-            them again; None: memory only.
+        cache_dir: folder where each photo's features are also stored on disk (``<conf digest>/<image name>.npz``,
+            the conf in ``<conf digest>/conf.json``; an entry is used only for the same file, by size and time, and
+            the same weight files, else replaced), as hloc keeps its reference features, so another run or
+            ``--resume`` does not extract them again; None: memory only.
     Raises:
         InputError: the model has no 3D points, or none of ``names`` is registered in it.
     """
@@ -169,23 +170,34 @@ class ReferencePhotos:
             self._features.popitem(last=False)
         return out
 
+    def _cache_folder(self, conf: str | dict[str, Any]) -> Path | None:
+        """The disk cache's folder for features of ``conf`` (None: memory only): one per conf, so that each photo
+        has one entry per conf, which a replaced photo overwrites."""
+        if self.cache_dir is None:
+            return None
+        return self.cache_dir / hashlib.blake2b(json.dumps(conf, sort_keys=True).encode(), digest_size=8).hexdigest()
+
     def _extract(self, image: pycolmap.Image, conf: str | dict[str, Any]) -> Features:
-        """The photo's features from the disk cache, else extracted (and stored there)."""
+        """The photo's features from the disk cache when its entry was made from this file with these weights,
+        else extracted (and stored there, replacing a stale entry)."""
         path = self.image_dir / image.name
-        cached = None
-        if self.cache_dir is not None and path.is_file():
-            stat = path.stat()  # a replaced photo gets another file
-            key = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, conf], sort_keys=True)
-            cached = self.cache_dir / f"{hashlib.blake2b(key.encode(), digest_size=16).hexdigest()}.npz"
-            if cached.is_file():
-                try:
-                    with np.load(cached) as f:
+        folder = self._cache_folder(conf)
+        cached = None if folder is None else folder / f"{image.name}.npz"
+        version = ""
+        if cached is not None and path.is_file():
+            stat = path.stat()  # a replaced photo has another size or time
+            version = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, weights_version()])
+            try:
+                with np.load(cached) as f:
+                    if str(f["version"]) == version:
                         return Features(
                             f["keypoints"], f["scores"], f["descriptors"], tuple(f["image_size"].tolist()),
                             scales=f["scales"] if "scales" in f.files else None,
                             oris=f["oris"] if "oris" in f.files else None, extractor=str(f["extractor"]) or None)
-                except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # damaged: extract again
-                    logger.debug(f"photo features cache: {cached} unreadable ({e}), extracting again")
+            except FileNotFoundError:
+                pass
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # damaged: extract again
+                logger.debug(f"photo features cache: {cached} unreadable ({e}), extracting again")
         pixels, _ = load_image(path, image.camera)
         feats = extract(pixels, conf)
         if cached is not None:
@@ -193,8 +205,11 @@ class ReferencePhotos:
             buffer = _io.BytesIO()
             np.savez(buffer, keypoints=feats.keypoints, scores=feats.scores, descriptors=feats.descriptors,
                      image_size=np.array(feats.image_size), extractor=np.array(feats.extractor or ""),
-                     **{k: v for k, v in arrays.items() if v is not None})
+                     version=np.array(version), **{k: v for k, v in arrays.items() if v is not None})
             try:
+                conf_file = folder / "conf.json"
+                if not conf_file.is_file():  # says which conf a folder holds, for whoever cleans the cache
+                    atomic_write(conf_file, json.dumps(conf, indent=1, sort_keys=True))
                 atomic_write(cached, buffer.getvalue())
             except OSError as e:  # a read-only map: memory only
                 logger.warning(f"photo features cache: cannot write {cached} ({e}); not caching on disk")
