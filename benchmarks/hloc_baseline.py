@@ -112,13 +112,15 @@ def correspondences(
 
 
 def estimate_pose(
-    points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.Camera, max_error: float
+    points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.Camera, max_error: float, random_seed: int = -1
 ) -> dict[str, Any] | None:
-    """pycolmap LO-RANSAC absolute pose + refinement (hloc's defaults but the threshold); None when it fails."""
+    """pycolmap LO-RANSAC absolute pose + refinement (hloc's defaults but the threshold: unseeded, as hloc); None
+    when it fails."""
     if len(points2D) < 4:
         return None
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = max_error
+    options.ransac.random_seed = random_seed
     return pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, options)
 
 

@@ -11,9 +11,9 @@ from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
 from .icomma import IcommaResult, refine_icomma
 from .localizer import Localizer
-from .photos import PhotoResult, ReferencePhotos, associate_points3D, finish_with_photos
+from .photos import PhotoResult, ReferencePhotos, associate_points3D, finish_with_photos, photo_correspondences
 from .pnp import PnPResult, refine_pnp
 
 __all__ = ["Frame", "IcommaConf", "IcommaResult", "Localizer", "LocalizerConf", "PhotoResult", "PnPResult",
            "REFINE_MODES", "ReferencePhotos", "associate_points3D", "candidate_psnrs", "confs", "finish_with_photos",
-           "keep_mask", "make_conf", "refine_icomma", "refine_pnp"]
+           "keep_mask", "make_conf", "photo_correspondences", "refine_icomma", "refine_pnp"]

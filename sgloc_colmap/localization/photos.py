@@ -240,6 +240,25 @@ class PhotoResult:
                 "timings": dict(self.timings)}
 
 
+def photo_correspondences(photos: ReferencePhotos, query_features: Features, chosen: Sequence[pycolmap.Image],
+                          conf: LocalizerConf) -> tuple[np.ndarray, np.ndarray, int]:
+    """The query's 2D-3D matches through the ``chosen`` photos: the query (``query_features``, full-resolution
+    pixels) matched with each photo, each match to a photo keypoint with a 3D point kept once per (query keypoint,
+    3D point) in the order found. Returns (points2D [M, 2], points3D [M, 3], raw matches)."""
+    pairs: dict[tuple[int, int], None] = {}
+    num_matches = 0
+    for image in chosen:
+        ref = photos.features(image, conf.features, conf.photo_association_px)
+        matches, _ = match_features(query_features, ref.features, conf.features)
+        num_matches += len(matches)
+        point_ids = ref.point3D_ids[matches[:, 1]]
+        tied = point_ids >= 0
+        pairs.update(dict.fromkeys(zip(matches[tied, 0].tolist(), point_ids[tied].tolist())))
+    points2D = query_features.keypoints[[q for q, _ in pairs]].astype(np.float64).reshape(-1, 2)
+    points3D = np.array([photos.model.points3D[pid].xyz for _, pid in pairs]).reshape(-1, 3)
+    return points2D, points3D, num_matches
+
+
 def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
                        min_inliers: int, max_change: float | None,
                        coarse_poses: Sequence[np.ndarray] = ()) -> PhotoResult:
@@ -256,25 +275,16 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
         return result
     query_features = query.features(conf.features)
     start = tick(result.timings, "extract", start)
-    pairs: dict[tuple[int, int], None] = {}  # unique (query keypoint, 3D point), in the order found
-    for image in chosen:
-        ref = photos.features(image, conf.features, conf.photo_association_px)
-        matches, _ = match_features(query_features, ref.features, conf.features)
-        result.num_matches += len(matches)
-        point_ids = ref.point3D_ids[matches[:, 1]]
-        tied = point_ids >= 0
-        pairs.update(dict.fromkeys(zip(matches[tied, 0].tolist(), point_ids[tied].tolist())))
+    points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf)
     start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
-    result.num_points = len(pairs)
-    if len(pairs) < max(min_inliers, 4):
-        result.reason = f"{len(pairs)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
+    result.num_points = len(points2D)
+    if len(points2D) < max(min_inliers, 4):
+        result.reason = f"{len(points2D)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
         return result
-    points2D = query_features.keypoints[[q for q, _ in pairs]].astype(np.float64)
-    points3D = np.array([photos.model.points3D[pid].xyz for _, pid in pairs])
     ret = estimate_pose(points2D, points3D, query.camera, conf.photo_max_error)
     tick(result.timings, "pnp", start)
     if ret is None:
-        result.reason = f"no PnP pose from {len(pairs)} 2D-3D matches"
+        result.reason = f"no PnP pose from {len(points2D)} 2D-3D matches"
         return result
     result.cam_from_world = matrix_from_rigid(ret["cam_from_world"])
     result.num_inliers, result.inlier_mask = int(ret["num_inliers"]), np.asarray(ret["inlier_mask"], dtype=bool)

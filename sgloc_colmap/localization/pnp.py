@@ -156,11 +156,12 @@ def tracked_correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: n
 
 
 def estimate_pose(points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.Camera,
-                  max_error: float) -> dict | None:
-    """pycolmap LO-RANSAC PnP + refinement (``max_error`` in pixels); None when it finds no pose."""
+                  max_error: float, random_seed: int = 0) -> dict | None:
+    """pycolmap LO-RANSAC PnP + refinement (``max_error`` in pixels); None when it finds no pose. The fixed
+    ``random_seed`` makes results and tests reproducible (-1: COLMAP's random seed)."""
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = max_error
-    options.ransac.random_seed = 0  # reproducible results and tests
+    options.ransac.random_seed = random_seed
     # COLMAP's default gradient tolerance (1.0) stops the refinement far from the optimum when the residuals are
     # sub-pixel, as they are against renders of the map
     refinement = pycolmap.AbsolutePoseRefinementOptions(gradient_tolerance=1e-10, max_num_iterations=100)
