@@ -132,15 +132,17 @@ class Baseline:
         conf: feature preset (the triangulation's); max_side: the triangulation's extraction size.
         ransac_max_error: RANSAC threshold in pixels of the query image as given (hloc: 12).
         cache: pickle file for the mapping images' features.
+        random_seed: the RANSAC's seed (-1: random, as hloc; a fixed one makes a benchmark table reproducible).
     """
 
     def __init__(self, model: str | Path | pycolmap.Reconstruction, image_dir: str | Path,
                  conf: str | dict = "disk+lightglue", max_side: int | None = None, ransac_max_error: float = 12.0,
-                 cache: str | Path | None = None):
+                 cache: str | Path | None = None, random_seed: int = -1):
         self.model = model if isinstance(model, pycolmap.Reconstruction) else load_reconstruction(model)
         if self.model.num_points3D() == 0:
             raise InputError("the baseline needs a model with 3D points (run known-pose triangulation first)")
         self.conf, self.max_side, self.ransac_max_error = conf, max_side, ransac_max_error
+        self.random_seed = random_seed
         self.reference = reference_features(self.model, Path(image_dir), conf, max_side,
                                             None if cache is None else Path(cache))
         self.pose_of = {im.name: im.cam_from_world() for im in registered_images(self.model)}
@@ -161,7 +163,7 @@ class Baseline:
         extracted = time.perf_counter()
         points2D, points3D, num_matches = correspondences(query, db_names, self.reference, self.model, self.conf)
         matched = time.perf_counter()
-        ret = estimate_pose(points2D, points3D, camera, self.ransac_max_error)
+        ret = estimate_pose(points2D, points3D, camera, self.ransac_max_error, self.random_seed)
         done = time.perf_counter()
         out = {
             "points2D": points2D, "points3D": points3D, "num_matches": num_matches, "db": db_names,
@@ -178,18 +180,19 @@ class Baseline:
 
 def main(reference_sfm: str | Path, queries: str | Path, results: str | Path, images: str | Path,
          retrieval: str | Path | None = None, query_images: str | Path | None = None,
-         conf: str | dict = "disk+lightglue", max_side: int | None = None, cache: str | Path | None = None
-         ) -> dict[str, dict[str, Any]]:
+         conf: str | dict = "disk+lightglue", max_side: int | None = None, cache: str | Path | None = None,
+         random_seed: int = -1) -> dict[str, dict[str, Any]]:
     """Localize every query of an hloc query list; writes hloc's results file and ``<results>_logs.pkl``.
 
     Args:
         reference_sfm: known-pose triangulated model; images: its image folder.
         queries: hloc query list with intrinsics; query_images: their folder (default: ``images``).
         retrieval: hloc pairs file (default: every query against all mapping images).
+        random_seed: the RANSAC's seed (-1: random, as hloc).
     Returns:
         {query name: the output of :meth:`Baseline.localize`}.
     """
-    baseline = Baseline(reference_sfm, images, conf, max_side, cache=cache)
+    baseline = Baseline(reference_sfm, images, conf, max_side, cache=cache, random_seed=random_seed)
     pairs = parse_retrieval(retrieval) if retrieval is not None else {}
     query_dir = Path(query_images or images)
     outputs = {}
@@ -215,6 +218,7 @@ if __name__ == "__main__":
     parser.add_argument("--query-images", type=Path, help="query image folder (default: --images)")
     parser.add_argument("--features", default="disk+lightglue")
     parser.add_argument("--max-side", type=int, help="the triangulation's extraction size")
+    parser.add_argument("--random-seed", type=int, default=-1, help="RANSAC seed (default -1: random, as hloc)")
     args = parser.parse_args()
     main(args.reference_sfm, args.queries, args.results, args.images, args.retrieval, args.query_images,
-         args.features, args.max_side)
+         args.features, args.max_side, random_seed=args.random_seed)

@@ -17,7 +17,8 @@ map's own images.
 Baseline: the query is matched to the mapping images paired with it (``--baseline-pairs``: ``retrieval``, the
 nearest mapping views of the semantic retrieval's top submaps, hloc's pairs_from_retrieval with our retriever,
 10 per query; ``all``: every mapping image; ``auto``: all when the map has at most 20 images), 2D-3D through the
-triangulated tracks, pycolmap LO-RANSAC PnP. Its retrieval stage is timed separately.
+triangulated tracks, pycolmap LO-RANSAC PnP (seeded, as sgloc's, so that the table reproduces; hloc leaves it
+random). Its retrieval stage is timed separately.
 
 ``pnp+photos``: pnp, then the photo finish (sgloc_colmap.localization.photos) with the 3 mapping photos nearest to
 the refined pose and the 10 nearest to the coarse candidates (``photo_retrieved``), and the baseline's triangulated
@@ -52,6 +53,7 @@ from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs  # 
 DATASETS_DIR = ROOT.parent / "shared" / "datasets"
 FEATURES = "disk+lightglue"
 PHOTOS = 3  # mapping photos of the pnp+photos mode
+RANSAC_SEED = 0  # the baseline's, as sgloc's PnP: a table that reproduces (benchmarks/photo_spread.py: over seeds)
 
 
 @dataclass
@@ -146,7 +148,7 @@ def run_baseline(prepared: Prepared, work: Path, queries: Path, list_test: Path,
     pairs, retrieval_s = baseline_pairs(prepared, work, queries, choice)
     results = work / f"results_baseline_{'all' if pairs is None else 'semantic10'}_{queries.stem}.txt"
     outputs = hloc_baseline.main(prepared.baseline_model, queries, results, prepared.images, pairs,
-                                 conf=FEATURES, cache=work / "baseline_reference.pkl")
+                                 conf=FEATURES, cache=work / "baseline_reference.pkl", random_seed=RANSAC_SEED)
     metrics = steps.evaluate(prepared.gt, results, list_test)
     stages = {k: float(np.mean([o["timings"][k] for o in outputs.values()])) for k in ("extract", "match", "pnp",
                                                                                          "total")}
