@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
 
 import hloc_baseline  # noqa: E402
-from recipes import colmap_project, steps  # noqa: E402
+from recipes import colmap_project, hloc_reference, steps  # noqa: E402
 from sgloc_colmap import logger  # noqa: E402
 from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs  # noqa: E402
 
@@ -140,7 +140,7 @@ def baseline_pairs(prepared: Prepared, work: Path, queries: Path, choice: str) -
 
     pairs = work / f"pairs_semantic10_{queries.stem}.txt"
     start = time.perf_counter()
-    pairs_from_semantic_retrieval.main(prepared.map_dir, queries, pairs, num_matched=10, images=prepared.images)
+    pairs_from_semantic_retrieval.main(prepared.map_dir, pairs, 10, queries=queries, images=prepared.images)
     return pairs, (time.perf_counter() - start) / len(parse_image_list(queries))
 
 
@@ -157,18 +157,74 @@ def run_baseline(prepared: Prepared, work: Path, queries: Path, list_test: Path,
     return {"metrics": metrics, "stages": stages, "pairs": "all mapping images" if pairs is None else "semantic 10"}
 
 
+def map_build_seconds(map_dir: Path) -> float:
+    """Seconds that built a map: splat training and the retrieval model (map.json, retrieval.json)."""
+    import json
+
+    info = json.loads((map_dir / "map.json").read_text())
+    retrieval = map_dir / "retrieval" / "retrieval.json"
+    seconds = info.get("training", {}).get("train_seconds", float("nan"))
+    if retrieval.is_file():
+        seconds += json.loads(retrieval.read_text()).get("training", {}).get("total_seconds", 0.0)
+    return seconds
+
+
+def run_hloc(prepared: Prepared, work: Path, queries: Path, list_test: Path, modes: list[str]) -> list[tuple]:
+    """Real hloc (SIFT + NN-ratio, known-pose triangulation of the mapping images' poses) with exhaustive query
+    pairs and with the semantic pairs; then sgloc's localize_sfm called as hloc's is, on hloc's files, with the map
+    (each pnp mode). Rows (method, row)."""
+    from sgloc_colmap import localize_sfm
+
+    model = load_reconstruction(prepared.baseline_model)
+    mapping = sorted(im.name for im in model.images.values() if im.has_pose)
+    reference = hloc_reference.build_reference(model, prepared.images, mapping, work / "hloc")
+    names = [name for name, _ in parse_image_list(queries, with_intrinsics=True)]
+    prepend = any("/" in n for n in names)
+    exhaustive = hloc_reference.query_pairs(reference, queries, work / "hloc" / f"pairs-exhaustive_{queries.stem}.txt")
+    semantic, retrieval_s = baseline_pairs(prepared, work, queries, "retrieval")
+    rows, seeded = [], {"estimation": {"ransac": {"max_error": 12, "random_seed": RANSAC_SEED}}}
+
+    def row(results: Path, seconds: dict[str, float], build: float) -> dict:
+        stages = {k: v / len(names) for k, v in seconds.items()}
+        stages["total"] = sum(stages.values())
+        return {"metrics": steps.evaluate(prepared.gt, results, list_test), "stages": stages, "build": build}
+
+    for tag, pairs, extra in (("exhaustive", exhaustive, {}), ("semantic 10", semantic, {"retrieval": retrieval_s})):
+        results = work / "hloc" / f"results_hloc_{tag.replace(' ', '')}_{queries.stem}.txt"
+        features, matches, seconds = hloc_reference.localize(reference, queries, pairs, results,
+                                                             prepend_camera_name=prepend, config=seeded)
+        rows.append((f"hloc ({tag})", row(results, {**extra, **seconds}, reference.build_seconds)))
+        if tag != "exhaustive":
+            continue
+        for mode in (m for m in modes if m != "none"):
+            results = work / f"results_sgloc_{mode}_hloc_{queries.stem}.txt"
+            refine, photos = ("pnp", PHOTOS) if mode == "pnp+photos" else (mode, 0)
+            start = time.perf_counter()
+            localize_sfm.main(reference.sfm, queries, pairs, features, matches, results,
+                              covisibility_clustering=False, prepend_camera_name=prepend, config=seeded,
+                              map=prepared.map_dir, images=prepared.images, refine=refine, photos=photos,
+                              photos_model=prepared.baseline_model)
+            localized = {"extract": seconds["extract"], "match": seconds["match"],
+                         "localize": time.perf_counter() - start}
+            rows.append((f"sgloc {mode} + hloc's files", row(results, localized, reference.build_seconds
+                                                             + map_build_seconds(prepared.map_dir))))
+    return rows
+
+
 def format_stages(stages: dict[str, float]) -> str:
     parts = [f"{k} {v:.2f}" for k, v in stages.items() if k != "total"]
     return f"{stages.get('total', float('nan')):.2f} ({', '.join(parts)})"
 
 
 def print_table(rows: list[tuple[str, str, dict]]) -> None:
-    print("\n| dataset | method | localized | median t (cm) | median R (deg) | recall (5cm,5deg) "
-          "| s / query (stages) |\n|---|---|---|---|---|---|---|")
+    print("\n| dataset | method | localized | median t (cm) | median R (deg) | recall (1cm,1deg) | recall (5cm,5deg) "
+          "| s / query (stages) | build s |\n|---|---|---|---|---|---|---|---|---|")
     for dataset, method, row in rows:
         m = row["metrics"]
+        build = f"{row['build']:.0f}" if "build" in row else "-"
         print(f"| {dataset} | {method} | {m['num_localized']}/{m['num_images']} | {m['median_t_cm']:.2f} "
-              f"| {m['median_R_deg']:.3f} | {m['recall']['5cm_5deg'] * 100:.1f}% | {format_stages(row['stages'])} |")
+              f"| {m['median_R_deg']:.3f} | {m['recall']['1cm_1deg'] * 100:.1f}% "
+              f"| {m['recall']['5cm_5deg'] * 100:.1f}% | {format_stages(row['stages'])} | {build} |")
 
 
 def main() -> None:
@@ -185,6 +241,10 @@ def main() -> None:
                         default=["pnp", "pnp+photos", "none"])
     parser.add_argument("--topk", type=int, default=5)
     parser.add_argument("--baseline-pairs", choices=("auto", "retrieval", "all"), default="auto")
+    parser.add_argument("--hloc", nargs="?", type=Path, const=hloc_reference.SHARED_HLOC, default=None,
+                        help="also run real hloc (an installed hloc, or the checkout at this path; default: "
+                        "../shared/third_party/hloc) and sgloc on hloc's files, in the same run")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the hloc-style DISK+LightGlue baseline")
     parser.add_argument("--quick", action="store_true", help="5 queries per dataset, 500 mapping iterations, pnp only")
     args = parser.parse_args()
     if args.quick:
@@ -195,10 +255,17 @@ def main() -> None:
         work.mkdir(parents=True, exist_ok=True)
         prepared = prepare(name, work, args)
         queries, list_test = steps.subsample_queries(prepared.queries, prepared.list_test, work, args.max_queries)
+        build = map_build_seconds(prepared.map_dir)
         for mode in args.modes:
-            rows.append((name, f"sgloc {mode}", run_sgloc(prepared, mode, work, queries, list_test, args.topk)))
-        baseline = run_baseline(prepared, work, queries, list_test, args.baseline_pairs)
-        rows.append((name, f"baseline ({baseline['pairs']})", baseline))
+            row = run_sgloc(prepared, mode, work, queries, list_test, args.topk)
+            rows.append((name, f"sgloc {mode}", {**row, "build": build}))
+        if args.hloc is not None:
+            if hloc_reference.import_hloc(args.hloc) is None:
+                raise SystemExit(f"--hloc: no hloc package in {args.hloc} and none installed")
+            rows += [(name, method, row) for method, row in run_hloc(prepared, work, queries, list_test, args.modes)]
+        if not args.no_baseline:
+            baseline = run_baseline(prepared, work, queries, list_test, args.baseline_pairs)
+            rows.append((name, f"baseline ({baseline['pairs']})", baseline))
         logger.info(f"[bench] {name} done")
     print(f"\nmapping preset {args.preset}, iterations {args.iterations or 'preset (demo: 1000)'}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, features {FEATURES}")

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from types import ModuleType
+from typing import Any
 
 from . import __version__, evaluate, logger
 from .errors import InputError
@@ -38,11 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sgloc_colmap {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _convert_parser(subparsers)
-    from . import build_map, demo, localize_sfm, submaps
+    from . import build_map, demo, localize_sfm, pairs_from_semantic_retrieval, submaps
 
     for name, module, help_text in (
         ("map", build_map, "build a semantic 3DGS map (splats, submaps, retrieval model) from a COLMAP project"),
         ("submaps", submaps, "(re)build the submaps of a map directory"),
+        ("pairs", pairs_from_semantic_retrieval, "hloc retrieval pairs from the map's semantic retrieval"),
         ("localize", localize_sfm, "localize query images against a map (hloc results file and logs)"),
         ("evaluate", evaluate, "median errors and recalls of a results file (hloc protocol)"),
         ("demo", demo, "run the pipeline on a generated scene"),
@@ -51,14 +54,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run_module(run: Callable[[argparse.Namespace], Any], args: argparse.Namespace) -> int:
+    """Run a tool module's ``run_from_args``: bad input is one line and exit code 2, not a traceback."""
     try:
-        args.run(args)
+        run(args)
     except InputError as e:
         logger.error(str(e))
         return 2
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_module(args.run, args)
 
 
 if __name__ == "__main__":

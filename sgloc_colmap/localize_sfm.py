@@ -1,42 +1,61 @@
-"""Localize a list of query images against a map directory, as hloc's ``localize_sfm`` does against an SfM model.
+"""Localize a list of query images, a drop-in for hloc's ``localize_sfm``: hloc's call, files and logs.
 
-``main(reference_sfm, queries, retrieval, features, matches, results, ...)`` keeps hloc's first six arguments in
-hloc's order: ``reference_sfm`` is a map directory (``sgloc map``), ``queries`` an hloc query list with intrinsics
-(``name MODEL W H params...``; a glob pattern reads several), ``retrieval`` an optional hloc pairs file (then the
-retrieved mapping images' poses, from the map's reference model, are the coarse candidates instead of semantic
-retrieval), ``features`` / ``matches`` must be None (matching runs against renders of the map, not against
-feature files). It writes hloc's results file (``name qw qx qy qz tx ty tz``, cam_from_world; bare file names
-unless ``prepend_camera_name``) and ``<results>_logs.pkl``: ``{"reference_sfm", "retrieval", "features": None,
-"matches": None, "conf", "loc": {query: {"db", "PnP_ret", "candidates", "chosen", "success", "reason",
-"retrieval", "timings"}}}``.
+``main(reference_sfm, queries, retrieval, features, matches, results, ransac_thresh=12, covisibility_clustering=False,
+prepend_camera_name=False, config=None, *, map=None, ...)`` takes hloc's arguments with hloc's meanings, then ours:
+- hloc's call (an SfM model folder or a ``pycolmap.Reconstruction``, a pairs file, hloc's ``features.h5`` /
+  ``matches.h5``) and no map: hloc's structure-based result (:mod:`.localization.structure`: hloc's own functions
+  where hloc is importable), with hloc's fallback to the first retrieved image's pose;
+- with a map (``map=MAP_DIR``, or ``reference_sfm`` a map directory): the queries are read (from ``images``, default
+  the folder the map was built from, which is where hloc's features were extracted) and refined against renders of
+  the map; the structure-based pose from ``features`` / ``matches``, when given, is one more coarse candidate besides
+  the retrieved images' poses (``retrieval``) or the map's semantic retrieval; the localizer refines them and
+  chooses, and the structure-based pose stands where it agrees with the map's refined pose (the photo finish's bound;
+  the photo finish is then skipped) or where the map refines none; elsewhere the map's pose, with the photo finish
+  when ``photos``, replaces it.
+Files: hloc's results file (``name qw qx qy qz tx ty tz``, cam_from_world; bare file names unless
+``prepend_camera_name``) and ``<results>_logs.pkl`` ``{"features", "matches", "retrieval", "loc", "reference_sfm",
+"map", "conf"}``. ``loc[query]`` has hloc's keys with hloc's meanings: ``db`` (reference image ids), ``PnP_ret``
+(``cam_from_world``, ``num_inliers``, ``inlier_mask`` over the logged 2D-3D matches, ``camera``; None where no pose
+was found), ``keypoints_query``, ``points3D_ids``, ``points3D_xyz``, ``num_matches``, ``keypoint_index_to_db``,
+``covisibility_clustering`` (with clustering ``best_cluster`` and ``log_clusters`` as hloc's). The 2D-3D keys come from
+the features / matches (empty without them); a pose chosen by the map gets its inliers among them by reprojection
+within ``ransac_thresh``. Ours, under keys of their own: ``success``, ``reason``, ``timings`` (seconds per stage),
+and with a map ``submaps`` (retrieved submap ids), ``candidates``, ``chosen``, ``retrieval`` (method and reason),
+``structure`` (the structure-based pose, its inliers, and whether it stood against the map's refined pose:
+``accepted``, ``reason``, ``change``).
 
-Batch behaviour: a query that cannot be refined gets its best coarse pose (as hloc falls back to the top retrieved
-image), one that cannot be read gets the top retrieved pose when a pairs file gives one, else no pose; either way
-the reason goes to the logs and the batch continues. Both files are replaced atomically, every ``save_every``
-seconds and at the end (also on Ctrl-C), so an interruption loses little and never leaves a half-written file;
-``resume`` skips the queries already in the results file (queries that got no pose are tried again).
+Batch behaviour: a query that cannot be localized gets a fallback pose (the structure-based one, else its best
+coarse pose, as hloc falls back to the top retrieved image) or none, the reason goes to the logs and the batch
+continues. Both files are replaced atomically every ``save_every`` seconds and at the end (also on Ctrl-C);
+``resume`` skips the queries already in the results file.
 
 CLI: ``sgloc localize --map MAP_DIR --queries LIST --images DIR --results FILE [--retrieval PAIRS]
-[--refine pnp|icomma|none] [--topk K] [--conf PRESET] [--photos N [--photos-model DIR --photos-images DIR]]
-[--resume]``.
+[--refine pnp|icomma|none] [--topk K] [--conf PRESET] [--photos N ...] [--resume]``;
+``python -m sgloc_colmap.localize_sfm`` also takes hloc's flags (``--reference_sfm --queries --features --matches
+--retrieval --results --ransac_thresh --covisibility_clustering --prepend_camera_name``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pycolmap
 from tqdm import tqdm
 
 from . import logger
 from .errors import InputError
-from .io import load_image, logs_path_for, parse_image_lists, parse_poses, parse_retrieval, read_logs, write_logs, \
-    write_poses
+from .io import load_image, load_reconstruction, logs_path_for, parse_image_lists, parse_poses, parse_retrieval, \
+    read_logs, write_logs, write_poses
 from .localization import REFINE_MODES, Localizer, LocalizerConf, confs, make_conf
+from .localization.structure import StructureLocalizer, StructurePose, inliers_under
+from .mapping.splat_map import MAP_JSON
 
 
 def result_name(query: str, prepend_camera_name: bool) -> str:
@@ -45,118 +64,269 @@ def result_name(query: str, prepend_camera_name: bool) -> str:
     return "/".join(parts[-2:]) if prepend_camera_name and len(parts) > 1 else parts[-1]
 
 
-def coarse_from_pairs(localizer: Localizer, query: str, retrieval: dict[str, list[str]],
-                      topk: int) -> tuple[list[dict[str, Any]], str | None]:
-    """Coarse candidates of a query from a pairs file: the poses of its retrieved mapping images, in file order.
+def is_map_dir(path: Any) -> bool:
+    """Whether ``path`` is a map directory (``sgloc map``) rather than an SfM model or a Reconstruction."""
+    return isinstance(path, (str, Path)) and (Path(path) / MAP_JSON).is_file()
+
+
+@dataclass
+class Session:
+    """What every query of a batch is localized with.
+
+    Attributes:
+        reference: the model whose image ids ``db`` holds (``reference_sfm``; the map's reference without one);
+        localizer: the map's Localizer (None: structure-based only, as hloc);
+        structure: hloc's features / matches (None: render-based only);
+        pairs: the retrieval pairs file's {query: [reference names]} (None: the map's semantic retrieval);
+        image_dir: the folder the query names are relative to (with a map);
+        ransac_thresh: hloc's RANSAC error in pixels, also the inlier test of a pose chosen by the map.
+    """
+
+    reference: pycolmap.Reconstruction
+    localizer: Localizer | None
+    structure: StructureLocalizer | None
+    pairs: dict[str, list[str]] | None
+    image_dir: Path | None
+    ransac_thresh: float
+
+    @functools.cached_property
+    def image_ids(self) -> dict[str, int]:
+        return {im.name: image_id for image_id, im in self.reference.images.items()}
+
+
+def coarse_from_pairs(session: Session, names: list[str], topk: int) -> tuple[list[dict[str, Any]], str | None]:
+    """Coarse candidates from a query's retrieved reference images: their poses in the map, in file order.
 
     Returns:
         (candidates, None) or ([], why there are none).
     """
-    if query not in retrieval:
-        return [], "the query is not in the retrieval pairs file"
-    poses = localizer.reference_poses
-    db = [name for name in retrieval[query] if name in poses]
-    if len(db) < len(retrieval[query]):
-        logger.debug(f"{query}: {len(retrieval[query]) - len(db)} retrieved images are not in the map")
+    poses = session.localizer.reference_poses
+    db = [name for name in names if name in poses]
+    if len(db) < len(names):
+        logger.debug(f"{len(names) - len(db)} retrieved images are not in the map")
     if not db:
         return [], "none of its retrieved images is in the map's reference model"
     return [{"cam_from_world": poses[name], "score": -rank, "source": name}
             for rank, name in enumerate(db[:topk])], None
 
 
-def failure(reason: str, coarse: list[dict[str, Any]], timings: dict[str, float]) -> dict[str, Any]:
-    """Log entry of a query that could not be localized: its top coarse pose when there is one, else no pose."""
-    pose = coarse[0]["cam_from_world"] if coarse else None
-    return {"db": [c["source"] for c in coarse], "PnP_ret": {"cam_from_world": pose, "num_inliers": 0,
-            "success": False}, "candidates": coarse, "chosen": 0 if coarse else None, "success": False,
-            "reason": reason, "retrieval": None, "timings": timings}
+def no_matches_log(db: list[int]) -> dict[str, Any]:
+    """hloc's per-query log keys where no features / matches were given."""
+    return {"db": db, "PnP_ret": None, "keypoints_query": np.zeros((0, 2)), "points3D_ids": [], "points3D_xyz": None,
+            "num_matches": 0, "keypoint_index_to_db": ([], []), "covisibility_clustering": False}
 
 
-def localize_query(localizer: Localizer, name: str, camera: pycolmap.Camera, image_dir: Path,
-                   retrieval: dict[str, list[str]] | None) -> dict[str, Any]:
-    """Localize one query of the batch; never raises for a bad query (the reason goes to its log entry)."""
+def reported_log(structure_log: dict[str, Any]) -> dict[str, Any] | None:
+    """The part of a structure log whose ``PnP_ret`` hloc reads: the log itself, or with clustering the best
+    cluster's (the first one when none gave a pose, as hloc's visualization takes); None without clusters."""
+    if not structure_log.get("covisibility_clustering"):
+        return structure_log
+    clusters = structure_log["log_clusters"]
+    return clusters[structure_log["best_cluster"] or 0] if clusters else None
+
+
+def localize_query(session: Session, name: str, camera: pycolmap.Camera) -> tuple[pycolmap.Rigid3d | None, dict]:
+    """Localize one query of the batch; never raises for a bad query (the reason goes to its log entry).
+
+    Returns:
+        (cam_from_world or None, the query's log entry).
+    """
     start = time.perf_counter()
-    coarse = None
-    if retrieval is not None:
-        coarse, why = coarse_from_pairs(localizer, name, retrieval, localizer.conf.topk)
-        if why:
-            return failure(why, [], {"total": time.perf_counter() - start})
+    timings: dict[str, float] = {}
+    names = None
+    if session.pairs is not None:
+        names = session.pairs.get(name)
+        if names is None:
+            return None, {**no_matches_log([]), "success": False, "timings": {"total": 0.0},
+                          "reason": "the query is not in the retrieval pairs file"}
+    ids = session.image_ids
+    db = [ids[n] for n in names if n in ids] if names is not None else []
+    structure_ret, log, why = None, no_matches_log(db), None
+    if session.structure is not None:
+        try:
+            structure_ret, log = session.structure.localize(name, camera, session.structure.db_ids(names))
+        except InputError as e:
+            why = str(e)
+        timings["structure"] = time.perf_counter() - start
+        if structure_ret is None and why is None:
+            why = f"no PnP pose from {log.get('num_matches', 0)} 2D-3D matches"
+    if session.localizer is None:
+        pose = None if structure_ret is None else structure_ret["cam_from_world"]
+        if pose is None and db and not log["covisibility_clustering"]:  # hloc's fallback: the first retrieved image
+            pose = session.reference.images[db[0]].cam_from_world()
+        timings["total"] = time.perf_counter() - start
+        return pose, {**log, "success": structure_ret is not None, "reason": why, "timings": timings}
+    return localize_with_map(session, name, camera, names, structure_ret, log, timings, start)
+
+
+def localize_with_map(session: Session, name: str, camera: pycolmap.Camera, names: list[str] | None,
+                      structure_ret: dict | None, log: dict[str, Any], timings: dict[str, float],
+                      start: float) -> tuple[pycolmap.Rigid3d | None, dict]:
+    """The map's stages for one query, from the structure-based pose (if any) and the retrieved images (if any)."""
+    localizer = session.localizer
+    coarse: list[dict[str, Any]] = []
+    if structure_ret is not None:
+        coarse.append({"cam_from_world": structure_ret["cam_from_world"], "source": "features"})
+    why = None
+    if names is not None:
+        from_pairs, why = coarse_from_pairs(session, names, localizer.conf.topk)
+        coarse += from_pairs
+    ours: dict[str, Any] = {"structure": None if structure_ret is None else {
+        "cam_from_world": structure_ret["cam_from_world"], "num_inliers": int(structure_ret["num_inliers"])}}
+
+    def fallback(reason: str) -> tuple[pycolmap.Rigid3d | None, dict]:
+        pose = coarse[0]["cam_from_world"] if coarse else None
+        timings["total"] = time.perf_counter() - start
+        return pose, {**log, **ours, "submaps": [], "candidates": coarse, "chosen": 0 if coarse else None,
+                      "success": False, "reason": reason, "retrieval": None, "timings": timings}
+
+    if names is not None and not coarse:
+        return fallback(why)
     try:
-        image, camera = load_image(image_dir / name, camera)
         loaded = time.perf_counter()
-        out = localizer.localize(image, camera, coarse)
+        image, camera = load_image(session.image_dir / name, camera)
+        timings["load"] = time.perf_counter() - loaded
+        out = localizer.localize(image, camera, coarse or None, None if structure_ret is None else
+                                 StructurePose.from_log(structure_ret, log, session.structure.reconstruction))
     except InputError as e:
-        return failure(str(e), coarse or [], {"total": time.perf_counter() - start})
+        return fallback(str(e))
     except Exception as e:  # noqa: BLE001 - one query's unexpected failure must not end the batch
         logger.exception(f"{name}: localization failed")
-        return failure(f"{type(e).__name__}: {e}", coarse or [], {"total": time.perf_counter() - start})
-    timings = {"load": loaded - start, **out["timings"]}
+        return fallback(f"{type(e).__name__}: {e}")
+    timings.update(out["timings"])
     timings["total"] = time.perf_counter() - start
-    return {
-        "db": [c["source"] if c["submap_id"] is None else c["submap_id"] for c in out["candidates"]],
-        "PnP_ret": {"cam_from_world": out["cam_from_world"], "num_inliers": out["num_inliers"],
-                    "inlier_mask": out["inlier_mask"], "success": out["success"]},
-        "candidates": out["candidates"], "chosen": out["chosen"], "success": out["success"], "reason": out["reason"],
-        "retrieval": out["retrieval"], "timings": timings,
-    }
+    pose, success = out["cam_from_world"], out["success"]
+    ours["structure"] = None if structure_ret is None else {**ours["structure"], **out["structure"]}
+    if session.structure is None:
+        log = {**log, "db": log["db"] or db_of_candidates(session, out["candidates"])}
+    target = reported_log(log)
+    if target is not None and ours["structure"] and ours["structure"]["accepted"]:
+        target["PnP_ret"] = {**target["PnP_ret"], "success": True}  # hloc's own result stands
+    elif target is not None:
+        if len(target["points3D_ids"]):
+            mask = inliers_under(target, pose, camera, session.structure.reconstruction, session.ransac_thresh)
+        else:
+            mask = np.asarray(out["inlier_mask"], dtype=bool)  # over the map's own 2D-3D matches
+        target["PnP_ret"] = {"cam_from_world": pose, "num_inliers": int(mask.sum()), "inlier_mask": mask,
+                             "camera": camera, "success": success}
+    return pose, {**log, **ours, "submaps": [c["submap_id"] for c in out["candidates"] if c["submap_id"] is not None],
+                  "candidates": out["candidates"], "chosen": out["chosen"], "success": success, "reason": out["reason"],
+                  "retrieval": out["retrieval"], "timings": timings}
+
+
+def db_of_candidates(session: Session, candidates: list[dict[str, Any]]) -> list[int]:
+    """Reference image ids behind the map's candidates, in candidate order: a pairs file's image, or the mapping
+    view nearest to a retrieved submap."""
+    from .pairs_from_semantic_retrieval import views_by_proximity
+
+    ids, names = session.image_ids, []
+    for c in candidates:
+        name = c["source"]
+        if c["submap_id"] is not None:
+            retriever = session.localizer.retriever
+            submap = next(s for s in retriever.submaps if s.id == c["submap_id"])
+            name = views_by_proximity(submap, retriever.views.views)[0]
+        if name in ids and name not in names:
+            names.append(name)
+    return [ids[n] for n in names]
+
+
+def open_session(reference_sfm: str | Path | pycolmap.Reconstruction, retrieval: str | Path | None,
+                 features: str | Path | None, matches: str | Path | None, ransac_thresh: float,
+                 covisibility_clustering: bool, config: dict | None, map_dir: str | Path | None,
+                 images: str | Path | None, conf: LocalizerConf, photos_model: str | Path | None,
+                 photos_images: str | Path | None) -> Session:
+    """Check the inputs of a batch and load what it localizes with (before any query is read)."""
+    if (features is None) != (matches is None):
+        raise InputError("features and matches go together: give both hloc files or neither")
+    if map_dir is None and is_map_dir(reference_sfm):
+        map_dir, reference_sfm = reference_sfm, None
+    if map_dir is None and (features is None or retrieval is None):
+        raise InputError(f"{reference_sfm} is not a map directory, so this is hloc's structure-based call: it needs "
+                         "retrieval pairs, features and matches (or pass map=MAP_DIR)")
+    localizer = None
+    if map_dir is not None:
+        localizer = Localizer(map_dir, conf, source_model=photos_model, source_images=photos_images)
+    if isinstance(reference_sfm, pycolmap.Reconstruction):
+        reference = reference_sfm
+    elif reference_sfm is not None:
+        reference = load_reconstruction(reference_sfm)
+    elif features is not None:  # the map's own COLMAP model, which hloc's triangulation kept the ids of
+        reference = load_reconstruction(photos_model or localizer.map.info.get("source", {}).get("colmap") or
+                                        localizer.map_dir / "reference")
+    else:
+        reference = localizer.map.reference
+    structure = None
+    if features is not None:
+        structure = StructureLocalizer(reference, features, matches, ransac_thresh, covisibility_clustering, config)
+    pairs = parse_retrieval(retrieval) if retrieval is not None else None
+    image_dir = None
+    if localizer is not None:
+        image_dir = Path(images or localizer.map.info.get("source", {}).get("images", ""))
+        if not image_dir.is_dir():
+            raise InputError("query image folder not found (pass images=)", image_dir)
+        if pairs is None:
+            localizer.retriever  # noqa: B018 - fail now, not at every query, when the map has no submaps
+    return Session(reference, localizer, structure, pairs, image_dir, ransac_thresh)
 
 
 def main(
-    reference_sfm: str | Path,
+    reference_sfm: str | Path | pycolmap.Reconstruction | None,
     queries: str | Path,
     retrieval: str | Path | None = None,
-    features: Any = None,
-    matches: Any = None,
+    features: str | Path | None = None,
+    matches: str | Path | None = None,
     results: str | Path | None = None,
+    ransac_thresh: float = 12,
+    covisibility_clustering: bool = False,
+    prepend_camera_name: bool = False,
+    config: dict[str, Any] | None = None,
     *,
-    images: str | Path,
+    map: str | Path | None = None,  # noqa: A002 - the name hloc users pass
+    images: str | Path | None = None,
     refine: str | None = None,
     topk: int | None = None,
     resume: bool = False,
     conf: LocalizerConf | str | dict[str, Any] | None = None,
-    prepend_camera_name: bool = False,
     save_every: float = 30.0,
     photos: int | None = None,
     photos_model: str | Path | None = None,
     photos_images: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Localize every query of ``queries`` against the map ``reference_sfm`` and write ``results`` and its logs.
+    """Localize every query of ``queries`` and write ``results`` and its logs (see the module docstring).
 
     Args:
-        reference_sfm: map directory; queries: hloc query list with intrinsics (or a glob of lists);
-        retrieval: optional hloc pairs file (query -> mapping images); features, matches: must be None;
-        results: output results file; images: folder the query names are relative to;
-        refine, topk: override ``conf``'s (default "pnp" and 5); conf: Localizer conf (preset name, dict, ...);
-        resume: skip the queries already in ``results``; prepend_camera_name: as hloc;
-        save_every: seconds between intermediate writes of the results and logs;
-        photos: override ``conf``'s photo finish (photos nearest to the refined pose, 0: off); photos_model,
-            photos_images: the COLMAP model with 3D points and the image folder it uses (default: the map's source,
-            from map.json).
+        reference_sfm: hloc's reference SfM model (folder or Reconstruction) that ``features`` / ``matches`` refer
+            to, or a map directory; queries: hloc query list with intrinsics (or a glob of lists);
+        retrieval: hloc pairs file (query -> reference images), needed without a map;
+        features, matches: hloc's ``features.h5`` / ``matches.h5`` (both or neither; needed without a map);
+        results: output results file; ransac_thresh, covisibility_clustering, prepend_camera_name, config: as hloc's;
+        map: map directory (``sgloc map``) to refine against; images: folder the query names are relative to (with a
+            map; default: the map's source image folder);
+        refine, topk, photos: override ``conf``'s; conf: Localizer conf (preset name, dict, ...);
+        resume: skip the queries already in ``results``; save_every: seconds between intermediate writes;
+        photos_model, photos_images: COLMAP model with 3D points and its image folder for the photo finish
+            (default: the map's source, from map.json).
     Returns:
         The logs dict (also written to ``<results>_logs.pkl``).
     Raises:
-        InputError: features/matches given, no results path, an empty or unreadable query list, a missing image
-            folder, an incomplete map directory, or (without ``retrieval``) a map without submaps.
+        InputError: no results path, an empty or unreadable query list, missing files or folders, an incomplete map
+            directory, hloc's call without its files, or (with a map and no ``retrieval``) a map without submaps.
     """
-    if features is not None or matches is not None:
-        raise InputError("features and matches must be None: sgloc matches queries against renders of the map, "
-                         "not against hloc feature/match files (pass the map directory as reference_sfm)")
     if results is None:
         raise InputError("a results file path is required")
-    results, image_dir = Path(results), Path(images)
-    if not image_dir.is_dir():
-        raise InputError("query image folder not found", image_dir)
+    results = Path(results)
     query_list = parse_image_lists(queries, with_intrinsics=True)
-    pairs = parse_retrieval(retrieval) if retrieval is not None else None
-    localizer = Localizer(reference_sfm, make_conf(conf, refine=refine, topk=topk, photos=photos),
-                          source_model=photos_model, source_images=photos_images)
-    if pairs is None:
-        localizer.retriever  # noqa: B018 - fail now, not at every query, when the map has no submaps
-
+    session = open_session(reference_sfm, retrieval, features, matches, ransac_thresh, covisibility_clustering,
+                           config, map, images, make_conf(conf, refine=refine, topk=topk, photos=photos),
+                           photos_model, photos_images)
+    localizer = session.localizer
     poses: dict[str, pycolmap.Rigid3d] = {}
-    logs: dict[str, Any] = {"reference_sfm": str(reference_sfm), "retrieval": None if retrieval is None else
-                            str(retrieval), "features": None, "matches": None,
-                            "conf": dataclasses.asdict(localizer.conf), "loc": {}}
+    logs: dict[str, Any] = {
+        "features": features, "matches": matches, "retrieval": retrieval, "loc": {},
+        "reference_sfm": reference_sfm if isinstance(reference_sfm, (str, Path)) else None,
+        "map": None if localizer is None else str(localizer.map_dir),
+        "conf": None if localizer is None else dataclasses.asdict(localizer.conf)}
     if resume and results.is_file():
         poses = parse_poses(results)
         if logs_path_for(results).is_file():
@@ -164,7 +334,9 @@ def main(
     todo = [(name, camera) for name, camera in query_list if result_name(name, prepend_camera_name) not in poses]
     if resume:
         logger.info(f"Resuming: {len(query_list) - len(todo)} of {len(query_list)} queries already localized")
-    logger.info(f"Localizing {len(todo)} queries with refine={localizer.conf.refine}, topk={localizer.conf.topk}")
+    logger.info(f"Localizing {len(todo)} queries" + ("" if localizer is None else
+                f" with refine={localizer.conf.refine}, topk={localizer.conf.topk}")
+                + ("" if session.structure is None else " from hloc's features and matches"))
 
     def save() -> None:
         write_poses(results, poses, prepend_camera_name)
@@ -173,11 +345,10 @@ def main(
     last_save = time.perf_counter()
     try:
         for name, camera in tqdm(todo, desc="localize", unit="query"):
-            entry = localize_query(localizer, name, camera, image_dir, pairs)
+            pose, entry = localize_query(session, name, camera)
             logs["loc"][name] = entry
             if not entry["success"]:
                 logger.warning(f"{name}: {entry['reason']}")
-            pose = entry["PnP_ret"]["cam_from_world"]
             if pose is not None:
                 poses[name] = pose
             if time.perf_counter() - last_save > save_every:
@@ -191,11 +362,19 @@ def main(
     return logs
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--map", dest="map_dir", type=Path, required=True, help="map directory (sgloc map)")
+def add_arguments(parser: argparse.ArgumentParser, hloc_flags: bool = False) -> None:
+    """``sgloc localize``'s arguments; ``hloc_flags``: also hloc's ``localize_sfm`` flags, with ``--map`` optional."""
+    if hloc_flags:
+        parser.add_argument("--reference_sfm", type=Path, help="hloc's reference SfM model (or a map directory)")
+        parser.add_argument("--features", type=Path, help="hloc features.h5 of the queries")
+        parser.add_argument("--matches", type=Path, help="hloc matches.h5 of the query pairs")
+        parser.add_argument("--ransac_thresh", type=float, default=12.0)
+        parser.add_argument("--covisibility_clustering", action="store_true")
+    parser.add_argument("--map", dest="map_dir", type=Path, required=not hloc_flags, help="map directory (sgloc map)")
     parser.add_argument("--queries", type=Path, required=True,
                         help="hloc query list with intrinsics: name MODEL W H params... (a glob reads several)")
-    parser.add_argument("--images", type=Path, required=True, help="folder the query names are relative to")
+    parser.add_argument("--images", type=Path, required=not hloc_flags,
+                        help="folder the query names are relative to" + (" (default: the map's)" if hloc_flags else ""))
     parser.add_argument("--results", type=Path, required=True, help="output hloc results file")
     parser.add_argument("--retrieval", type=Path, help="hloc pairs file: coarse poses from these mapping images "
                         "instead of semantic retrieval")
@@ -209,18 +388,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "with the localizer's features (default: the map's source model)")
     parser.add_argument("--photos-images", type=Path, help="image folder of --photos-model (default: the map's)")
     parser.add_argument("--resume", action="store_true", help="skip the queries already in the results file")
-    parser.add_argument("--prepend-camera-name", action="store_true",
-                        help="write parent-folder/file names in the results (as hloc's option)")
+    parser.add_argument("--prepend-camera-name", "--prepend_camera_name", dest="prepend_camera_name",
+                        action="store_true", help="write parent-folder/file names in the results (as hloc's option)")
 
 
 def run_from_args(args: argparse.Namespace) -> None:
-    main(args.map_dir, args.queries, args.retrieval, None, None, args.results, images=args.images,
-         refine=args.refine, topk=args.topk, resume=args.resume, conf=args.conf,
-         prepend_camera_name=args.prepend_camera_name, photos=args.photos, photos_model=args.photos_model,
+    hloc = dict(ransac_thresh=args.ransac_thresh, covisibility_clustering=args.covisibility_clustering) \
+        if "ransac_thresh" in args else {}
+    reference_sfm = getattr(args, "reference_sfm", None)
+    if reference_sfm is None and args.map_dir is None:
+        raise InputError("give --reference_sfm (hloc's model) or --map (a map directory)")
+    main(reference_sfm if reference_sfm is not None else args.map_dir, args.queries, args.retrieval,
+         getattr(args, "features", None), getattr(args, "matches", None), args.results,
+         prepend_camera_name=args.prepend_camera_name, **hloc,
+         map=args.map_dir if reference_sfm is not None else None, images=args.images, refine=args.refine,
+         topk=args.topk, resume=args.resume, conf=args.conf, photos=args.photos, photos_model=args.photos_model,
          photos_images=args.photos_images)
 
 
 if __name__ == "__main__":
+    from .cli import run_module
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    run_from_args(parser.parse_args())
+    add_arguments(parser, hloc_flags=True)
+    raise SystemExit(run_module(run_from_args, parser.parse_args()))

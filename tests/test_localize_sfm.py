@@ -58,12 +58,17 @@ def test_batch_writes_hloc_results_and_logs(scene, tmp_path):
         t, r = pose_errors(poses[name.split("/")[-1]], rigid_from_matrix(gt))
         assert t < 0.01 and r < 0.3, (name, t, r)
     stored = read_logs(results)
+    reference = SplatMap.load(scene["map"]).reference
     assert set(stored) >= {"loc", "retrieval", "features", "matches", "reference_sfm", "conf"}
     assert stored["features"] is None and stored["conf"]["refine"] == "pnp"
     for name in QUERIES:
         entry = stored["loc"][name]
         assert entry["success"] and entry["reason"] is None
-        assert entry["PnP_ret"]["num_inliers"] >= 12 and entry["db"][0].startswith("view_")
+        assert entry["PnP_ret"]["num_inliers"] >= 12 and entry["PnP_ret"]["camera"].width == WIDTH
+        # hloc's meaning: reference image ids, here those of the pairs file's images
+        assert [reference.images[i].name for i in entry["db"]] == [
+            f"view_{round(QUERIES[name] + d):02d}.png" for d in (0.4, -0.6)]
+        assert entry["submaps"] == [] and entry["candidates"][0]["source"] == reference.images[entry["db"][0]].name
         assert {"load", "retrieval", "filter", "refine", "total"} <= set(entry["timings"])
         assert entry["candidates"][entry["chosen"]]["psnr"] is not None
     assert logs["loc"].keys() == stored["loc"].keys()
@@ -127,9 +132,14 @@ def test_interrupted_batch_keeps_finished_queries(scene, tmp_path, monkeypatch):
 
 def test_clear_errors_for_bad_batch_input(scene, tmp_path):
     results = tmp_path / "results.txt"
-    with pytest.raises(InputError, match="features and matches must be None"):
+    with pytest.raises(InputError, match="features and matches go together"):
         localize_sfm.main(scene["map"], scene["queries"], scene["pairs"], tmp_path / "f.h5", None, results,
                           images=scene["images"])
+    with pytest.raises(InputError, match="f.h5: file not found"):
+        localize_sfm.main(scene["map"], scene["queries"], scene["pairs"], tmp_path / "f.h5", tmp_path / "m.h5",
+                          results, images=scene["images"])
+    with pytest.raises(InputError, match="not a map directory, so this is hloc's structure-based call"):
+        localize_sfm.main(scene["map"] / "reference", scene["queries"], scene["pairs"], None, None, results)
     empty = tmp_path / "empty.txt"
     empty.write_text("# no queries\n")
     with pytest.raises(InputError, match="empty"):
@@ -138,6 +148,9 @@ def test_clear_errors_for_bad_batch_input(scene, tmp_path):
     incomplete.mkdir()
     (incomplete / "splats.ply").write_bytes(b"")
     with pytest.raises(InputError, match="not a map directory"):
+        localize_sfm.main(scene["map"], scene["queries"], scene["pairs"], None, None, results, map=incomplete,
+                          images=scene["images"])
+    with pytest.raises(InputError, match="structure-based call"):
         localize_sfm.main(incomplete, scene["queries"], scene["pairs"], None, None, results, images=scene["images"])
     with pytest.raises(InputError, match="no submaps"):  # semantic retrieval needs the map's submaps
         localize_sfm.main(scene["map"], scene["queries"], None, None, None, results, images=scene["images"])

@@ -265,10 +265,11 @@ def test_pairs_file(trained_map: Path, tmp_path: Path) -> None:
         assert len(set(pairs[name])) == 4 and set(pairs[name]) <= mapping_names
         first = int(pairs[name][0][6:9])  # the top submap's own view comes first
         assert any(s.image_name == pairs[name][0] for s in submaps) and abs(-4.0 + 0.25 * first - x) < 1.6
-    assert pairs_main(trained_map, tmp_path / "queries.txt", tmp_path / "g.txt", 2, image_dir, method="global")
+    assert pairs_main(trained_map, tmp_path / "g.txt", 2, queries=tmp_path / "queries.txt", images=image_dir,
+                      method="global")
     # A missing query image is skipped with an error; the others still get their pairs.
     write_image_list(tmp_path / "with_missing.txt", [(n, CAMERA) for n in ["q/missing.png", *names[:2]]])
-    partial = pairs_main(trained_map, tmp_path / "with_missing.txt", tmp_path / "p.txt", 2, image_dir)
+    partial = pairs_main(trained_map, tmp_path / "p.txt", 2, queries=tmp_path / "with_missing.txt", images=image_dir)
     assert list(partial) == names[:2]
 
 

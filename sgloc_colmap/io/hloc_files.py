@@ -5,6 +5,8 @@
 - pairs file: ``query db`` per line, written without a trailing newline (hloc ``pairs_from_retrieval``)
 - results: ``name qw qx qy qz tx ty tz`` per line, world-to-camera (hloc ``localize_sfm``)
 - logs: ``<results>_logs.pkl``, a pickled dict
+- features / matches: hloc's HDF5 files (``features.h5``: ``name/keypoints`` [N, 2], hloc's pixel convention, top-left
+  pixel centre at (0, 0); ``matches.h5``: ``pair/matches0`` [N0] index into image 1's keypoints or -1), read only
 Every writer replaces its file atomically, so an interrupted run never leaves a half-written file.
 """
 
@@ -19,6 +21,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 import pycolmap
 
@@ -204,3 +207,51 @@ def read_logs(results: str | Path) -> dict[str, Any]:
             return pickle.load(f)
     except (pickle.UnpicklingError, EOFError) as e:
         raise InputError(f"not a readable logs pickle ({e})", path)
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """The key of an image pair in hloc's matches file (``separator="_"``: hloc's older layout)."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def _open_h5(path: str | Path) -> h5py.File:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", path)
+    try:
+        return h5py.File(str(path), "r", libver="latest")
+    except OSError as e:
+        raise InputError(f"not a readable HDF5 file ({e})", path)
+
+
+def read_keypoints(path: str | Path, name: str) -> np.ndarray:
+    """Keypoints ``[N, 2]`` (float64, hloc's convention: top-left pixel centre at (0, 0)) of ``name`` in an hloc
+    features file.
+
+    Raises:
+        InputError: no such file, or the image is not in it.
+    """
+    with _open_h5(path) as f:
+        if name not in f or "keypoints" not in f[name]:
+            raise InputError(f"no keypoints for image {name}", path)
+        return np.asarray(f[name]["keypoints"], dtype=np.float64)
+
+
+def read_matches(path: str | Path, name0: str, name1: str) -> np.ndarray:
+    """Matches ``[M, 2]`` (keypoint index in ``name0``, in ``name1``) of a pair in an hloc matches file, found under
+    either order and either of hloc's key layouts, as hloc's ``get_matches``.
+
+    Raises:
+        InputError: no such file, or the pair is not in it.
+    """
+    with _open_h5(path) as f:
+        for a, b, separator in ((name0, name1, "/"), (name1, name0, "/"), (name0, name1, "_"), (name1, name0, "_")):
+            key = names_to_pair(a, b, separator)
+            if key in f:
+                matches0 = np.asarray(f[key]["matches0"])
+                break
+        else:
+            raise InputError(f"no matches for the pair {name0} {name1} (matched with another pairs file?)", path)
+    index = np.flatnonzero(matches0 != -1)
+    matches = np.stack([index, matches0[index]], -1).astype(np.int64)
+    return matches if (a, b) == (name0, name1) else matches[:, ::-1]

@@ -28,10 +28,12 @@ from ..threads import limit_threads
 from .config import LocalizerConf, make_conf
 from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
+from .geometry import pose_change
 from .icomma import refine_icomma
 from .photos import ReferencePhotos, finish_with_photos
 from .pnp import refine_pnp
 from .rendering import psnr, render_numpy
+from .structure import StructurePose
 
 Coarse = Any  # a coarse pose: pycolmap.Rigid3d, [4, 4] array, {"cam_from_world", ...} or a retrieval.Candidate
 
@@ -186,14 +188,31 @@ class Localizer:
                              inlier_mask=result.inlier_mask, reason=None)
         return result.accepted
 
+    def check_structure(self, refined: pycolmap.Rigid3d | None, structure: StructurePose) -> dict[str, Any]:
+        """Whether a structure-based pose stands: it has ``conf.min_inliers`` inliers and lies within
+        ``conf.photo_max_change`` of the map's ``refined`` pose (None: the map refined none, nothing to check it
+        against), the photo finish's bound. Returns its log: "accepted", "reason", "change"."""
+        if structure.num_inliers < self.conf.min_inliers:
+            return {"accepted": False, "change": None,
+                    "reason": f"{structure.num_inliers} PnP inliers (need {self.conf.min_inliers})"}
+        if refined is None:
+            return {"accepted": True, "change": None, "reason": "the map refined no candidate"}
+        a, b = matrix_from_rigid(refined), matrix_from_rigid(structure.cam_from_world)
+        depth = structure.points3D @ a[2, :3] + a[2, 3]
+        change = pose_change(a, b, float(np.median(np.abs(depth))) if len(depth) else 1.0)
+        if change > self.conf.photo_max_change:
+            return {"accepted": False, "change": change,
+                    "reason": f"{change:.3f} away from the map's pose (max {self.conf.photo_max_change})"}
+        return {"accepted": True, "change": change, "reason": None}
+
     def render_psnr(self, frame: Frame, cam_from_world: np.ndarray) -> float:
         """PSNR (dB) of the render at ``cam_from_world`` [4, 4], at the filter's resolution."""
         small = frame.scaled(self.conf.filter_max_side)
         return psnr(render_numpy(self.map, cam_from_world, small.camera, self.conf.backend)["rgb"], small.image)
 
     # --- the entry point --------------------------------------------------------------------------------------
-    def localize(self, image: np.ndarray, camera: pycolmap.Camera,
-                 coarse: Sequence[Coarse] | None = None) -> dict[str, Any]:
+    def localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None = None,
+                 structure: StructurePose | None = None) -> dict[str, Any]:
         """Localize one query image.
 
         Args:
@@ -201,19 +220,25 @@ class Localizer:
             camera: its intrinsics, any COLMAP model (undistorted to PINHOLE here).
             coarse: candidate poses (pycolmap.Rigid3d cam_from_world, or dicts with "cam_from_world" and optional
                 "score", "submap_id", "source"), best first; None: the map's semantic retrieval (top ``topk``).
+            structure: a structure-based pose (hloc's, from its feature and match files; usually also one of
+                ``coarse``): where :meth:`check_structure` accepts it against the map's refined pose, it is the
+                result and the photo finish is skipped (the photos would re-estimate it from the same kind of
+                matches); where the map refines no candidate, it is the result when it has enough inliers.
         Returns:
             dict with "cam_from_world" (pycolmap.Rigid3d), "num_inliers" (int), "inlier_mask" (bool [M] over the
             chosen candidate's 2D-3D matches), "candidates" (list of dicts, see :func:`_candidate`), "chosen"
             (index into candidates), "timings" {"retrieval", "filter", "refine", ["photos",] "total"} in seconds,
-            "success", "reason" (None, or why the pose is a coarse one), "retrieval" (method and reason).
+            "success", "reason" (None, or why the pose is a coarse one), "retrieval" (method and reason),
+            "structure" (:meth:`check_structure`'s log, None without ``structure``).
         Raises:
             InputError: the image does not fit its camera, the camera cannot be undistorted, no coarse candidate.
         """
         # retrieval and the matcher share the query's DISK pass when they see the same pixels
         with limit_threads(self.conf.num_threads, self.conf.num_threads), reuse_dense_passes():
-            return self._localize(image, camera, coarse)
+            return self._localize(image, camera, coarse, structure)
 
-    def _localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None) -> dict:
+    def _localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None,
+                  structure: StructurePose | None) -> dict:
         start = time.perf_counter()
         if np.asarray(image).dtype == np.uint8:
             image = np.asarray(image, dtype=np.float32) / 255.0
@@ -232,7 +257,14 @@ class Localizer:
         timings["refine"] = time.perf_counter() - start - timings["retrieval"] - timings["filter"]
         best = candidates[chosen]
         success = best["refined"] is not None
-        if self.conf.photos and self.conf.refine != "none":
+        pose = best["refined"] if success else best["cam_from_world"]
+        num_inliers, inlier_mask = (int(best["num_inliers"]), best["inlier_mask"]) if success else (0, None)
+        checked = None
+        if structure is not None:
+            checked = self.check_structure(best["refined"] if success else None, structure)
+            if checked["accepted"]:
+                pose, num_inliers, inlier_mask, success = structure.cam_from_world, structure.num_inliers, None, True
+        if self.conf.photos and self.conf.refine != "none" and not (checked and checked["accepted"]):
             finish_start = time.perf_counter()
             coarse_poses = [matrix_from_rigid(c["cam_from_world"]) for c in candidates]  # in retrieval order
             if success:
@@ -242,17 +274,18 @@ class Localizer:
                     if self.finish(frame, candidates[i], False, coarse_poses):
                         chosen, best, success = i, candidates[i], True
                         break
+            if best["refined"] is not None:
+                pose, num_inliers, inlier_mask = best["refined"], int(best["num_inliers"]), best["inlier_mask"]
             timings["photos"] = time.perf_counter() - finish_start
         reason = None if success else f"no candidate could be refined, coarse pose kept ({best['reason']})"
         if not success:
             logger.debug(f"localize: {reason}")
         timings["total"] = time.perf_counter() - start
         return {
-            "cam_from_world": best["refined"] if success else best["cam_from_world"],
-            "num_inliers": int(best["num_inliers"]) if success else 0,
-            "inlier_mask": best["inlier_mask"] if success else np.zeros(0, dtype=bool),
+            "cam_from_world": pose, "num_inliers": num_inliers,
+            "inlier_mask": np.zeros(0, dtype=bool) if inlier_mask is None else inlier_mask,
             "candidates": candidates, "chosen": chosen, "timings": timings, "success": success, "reason": reason,
-            "retrieval": retrieval,
+            "retrieval": retrieval, "structure": checked,
         }
 
     def refine_and_choose(self, frame: Frame, candidates: list[dict[str, Any]], order: list[int]) -> int:
