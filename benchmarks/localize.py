@@ -1,6 +1,8 @@
-"""Localization benchmark: sgloc (refine pnp, pnp+photos, and none for reference) side by side with an hloc-style
-structure-based baseline built from the same matcher (benchmarks/hloc_baseline.py), in one run. Prints a
-markdown table: median cm / deg, recall (5 cm, 5 deg) and seconds per query per stage.
+"""Localization benchmark: sgloc (refine pnp, pnp+photos, and none for reference) side by side with real hloc
+(``--hloc``) and an hloc-style structure-based baseline built from sgloc's matcher (benchmarks/hloc_baseline.py),
+in one run. Prints a markdown table: median cm / deg, recall (1 cm, 1 deg) and (5 cm, 5 deg), seconds per query
+per stage, and seconds to build the reference (map: splat training + retrieval model; hloc: features, matching,
+triangulation; the DISK triangulation that seeds the map is not counted).
 
 Datasets (``--datasets``; everything is cached under ``--work-dir`` and reused by the next run):
 - ``demo``: the generated room (data_tools.synthetic_scene, 7-Scenes layout) converted with depth-backprojected
@@ -20,12 +22,20 @@ nearest mapping views of the semantic retrieval's top submaps, hloc's pairs_from
 triangulated tracks, pycolmap LO-RANSAC PnP (seeded, as sgloc's, so that the table reproduces; hloc leaves it
 random). Its retrieval stage is timed separately.
 
+Real hloc (``--hloc [PATH]``: an installed hloc, or the checkout at PATH, default ../shared/third_party/hloc;
+recipes/hloc_reference.py): SIFT + NN-ratio features of the mapping images, pairs among them (exhaustive up to 40
+images, else hloc's pairs_from_poses, 20 each), hloc's known-pose triangulation of their poses; queries matched
+with every mapping image (``hloc (exhaustive)``) and with the semantic pairs (``hloc (semantic 10)``), hloc's
+localize_sfm. Then sgloc's localize_sfm called as hloc's is on the exhaustive files: without a map (``sgloc no map,
+hloc's files``: hloc's result) and with the map (``sgloc pnp, hloc's files``, ``sgloc pnp+photos, hloc's files``).
+hloc's RANSAC is seeded here too (``config``), so its rows reproduce.
+
 ``pnp+photos``: pnp, then the photo finish (sgloc_colmap.localization.photos) with the 3 mapping photos nearest to
 the refined pose and the 10 nearest to the coarse candidates (``photo_retrieved``), and the baseline's triangulated
 model as its 3D points (on the real datasets that is also the map's source model).
 
     python benchmarks/localize.py [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
-        [--iterations N] [--max-queries N] [--modes pnp pnp+photos none]
+        [--iterations N] [--max-queries N] [--modes pnp pnp+photos none] [--hloc [PATH]] [--no-baseline]
 """
 
 from __future__ import annotations
@@ -171,8 +181,8 @@ def map_build_seconds(map_dir: Path) -> float:
 
 def run_hloc(prepared: Prepared, work: Path, queries: Path, list_test: Path, modes: list[str]) -> list[tuple]:
     """Real hloc (SIFT + NN-ratio, known-pose triangulation of the mapping images' poses) with exhaustive query
-    pairs and with the semantic pairs; then sgloc's localize_sfm called as hloc's is, on hloc's files, with the map
-    (each pnp mode). Rows (method, row)."""
+    pairs and with the semantic pairs; then sgloc's localize_sfm called as hloc's is, on hloc's exhaustive files,
+    without a map and with it (each pnp mode). Every RANSAC seeded. Rows (method, row)."""
     from sgloc_colmap import localize_sfm
 
     model = load_reconstruction(prepared.baseline_model)
@@ -196,18 +206,19 @@ def run_hloc(prepared: Prepared, work: Path, queries: Path, list_test: Path, mod
         rows.append((f"hloc ({tag})", row(results, {**extra, **seconds}, reference.build_seconds)))
         if tag != "exhaustive":
             continue
-        for mode in (m for m in modes if m != "none"):
-            results = work / f"results_sgloc_{mode}_hloc_{queries.stem}.txt"
+        for mode in ("no map", *(m for m in modes if m != "none")):
+            results = work / f"results_sgloc_{mode.replace(' ', '')}_hloc_{queries.stem}.txt"
             refine, photos = ("pnp", PHOTOS) if mode == "pnp+photos" else (mode, 0)
+            with_map = {} if mode == "no map" else dict(
+                map=prepared.map_dir, images=prepared.images, refine=refine, photos=photos,
+                photos_model=prepared.baseline_model)
             start = time.perf_counter()
             localize_sfm.main(reference.sfm, queries, pairs, features, matches, results,
-                              covisibility_clustering=False, prepend_camera_name=prepend, config=seeded,
-                              map=prepared.map_dir, images=prepared.images, refine=refine, photos=photos,
-                              photos_model=prepared.baseline_model)
+                              covisibility_clustering=False, prepend_camera_name=prepend, config=seeded, **with_map)
             localized = {"extract": seconds["extract"], "match": seconds["match"],
                          "localize": time.perf_counter() - start}
-            rows.append((f"sgloc {mode} + hloc's files", row(results, localized, reference.build_seconds
-                                                             + map_build_seconds(prepared.map_dir))))
+            build = reference.build_seconds + (map_build_seconds(prepared.map_dir) if with_map else 0.0)
+            rows.append((f"sgloc {mode}, hloc's files", row(results, localized, build)))
     return rows
 
 

@@ -8,7 +8,8 @@ hloc comes from an installed ``hloc`` package or a checkout given by path (by de
   ``exhaustive_max`` images, else hloc's ``pairs_from_poses``), matches, and hloc's known-pose triangulation of the
   posed mapping model (no points);
 - :func:`localize`: the queries' features, their matches over the query pairs (:func:`query_pairs`: exhaustive with
-  the mapping images, or a given pairs file), and a ``localize_sfm.main`` call (hloc's own, or any function with its signature: ours).
+  the mapping images, or a given pairs file), and a ``localize_sfm.main`` call (hloc's own, or any function with
+  its signature: sgloc's).
 """
 
 from __future__ import annotations

@@ -166,8 +166,11 @@ def test_with_a_map_the_structure_pose_is_a_candidate(split, tmp_path):
         ret = entry["PnP_ret"]  # the chosen pose, its inliers among the logged 2D-3D matches
         assert len(ret["inlier_mask"]) == len(entry["points3D_ids"]) and ret["num_inliers"] == ret["inlier_mask"].sum()
         assert ret["num_inliers"] > 0.5 * entry["structure"]["num_inliers"]
+    from hloc.utils import viz_3d
     from hloc.visualization import visualize_loc
 
     visualize_loc(results, split["images"], load_reconstruction(split["reference"].sfm), n=1, top_k_db=1)
+    fig = viz_3d.init_figure()
+    viz_3d.plot_camera_colmap(fig, ret["cam_from_world"], ret["camera"])
     with open(f"{results}_logs.pkl", "rb") as f:  # hloc's own reader
         assert pickle.load(f)["loc"].keys() == logs["loc"].keys()

@@ -273,6 +273,42 @@ def test_pairs_file(trained_map: Path, tmp_path: Path) -> None:
     assert list(partial) == names[:2]
 
 
+def test_pairs_take_hlocs_arguments(trained_map: Path, tmp_path: Path) -> None:
+    """hloc's pairs_from_retrieval order (descriptors -> map dir, output, num_matched, query_prefix, query_list,
+    db_prefix, db_list, db_model), its flag names, and the keyword call."""
+    from sgloc_colmap.io import write_image
+
+    image_dir = tmp_path / "queries"
+    names = [f"q/{k}.png" for k in range(2)]
+    for name, x in zip(names, QUERY_XS):
+        write_image(image_dir / name, query_image(x))
+    with_intrinsics = tmp_path / "queries.txt"
+    write_image_list(with_intrinsics, [(n, CAMERA) for n in names])
+    reference = pairs_main(map_dir=trained_map, queries=with_intrinsics, output=tmp_path / "kw.txt", num_matched=3,
+                           images=image_dir)
+    bare = tmp_path / "names.txt"
+    write_image_list(bare, names)  # an hloc image list without intrinsics: COLMAP's camera guess
+    by_list = pairs_main(trained_map, tmp_path / "list.txt", 3, None, bare, images=image_dir)
+    by_prefix = pairs_main(trained_map, tmp_path / "prefix.txt", 3, "q/", images=image_dir)
+    assert list(by_list) == list(by_prefix) == list(reference) == names
+    assert by_list == by_prefix and all(len(v) == 3 for v in by_list.values())
+    allowed = [f"frame-{k:03d}.png" for k in range(0, 33, 2)]
+    restricted = pairs_main(trained_map, tmp_path / "db.txt", 3, query_list=names, db_list=allowed,
+                            images=image_dir)
+    assert all(set(v) <= set(allowed) for v in restricted.values())
+    assert pairs_main(trained_map, tmp_path / "dbp.txt", 2, query_list=names, db_prefix="frame-00",
+                      images=image_dir)["q/0.png"][0].startswith("frame-00")
+    with pytest.raises(InputError, match="name the queries"):
+        pairs_main(trained_map, tmp_path / "none.txt", 3, images=image_dir)
+    with pytest.raises(InputError, match="none of the map's mapping images"):
+        pairs_main(trained_map, tmp_path / "none.txt", 3, query_list=names, db_prefix="nothing", images=image_dir)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--descriptors", str(trained_map), "--output", str(tmp_path / "cli.txt"),
+                              "--num_matched", "3", "--query_prefix", "q/", "--images", str(image_dir)])
+    assert run_from_args(args) == by_prefix
+
+
 def test_no_segments_falls_back_to_global(trained_map: Path) -> None:
     retriever = SemanticRetriever.load(trained_map)
     retriever.segmenter = lambda image: np.full(image.shape[:2], -1, np.int32)

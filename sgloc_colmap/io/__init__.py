@@ -39,7 +39,7 @@ __all__ = [
     "as_rigid", "atomic_write", "camera_center", "format_camera", "intrinsics_matrix", "is_pinhole",
     "load_image", "load_reconstruction", "logs_path_for", "matrix_from_rigid", "parse_image_list",
     "parse_image_lists", "parse_poses", "parse_retrieval", "pinhole_camera", "qvec_tvec_from_rigid",
-    "read_image", "read_keypoints", "read_logs", "read_matches", "registered_images", "resize_image", "rigid_from_matrix",
-    "rigid_from_qvec_tvec", "scaled_size", "undistort_image", "validate_project", "write_image",
+    "read_image", "read_keypoints", "read_logs", "read_matches", "registered_images", "resize_image",
+    "rigid_from_matrix", "rigid_from_qvec_tvec", "scaled_size", "undistort_image", "validate_project", "write_image",
     "write_image_list", "write_logs", "write_pairs", "write_poses",
 ]
