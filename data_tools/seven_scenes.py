@@ -19,7 +19,7 @@ import pycolmap
 
 from sgloc_colmap import logger
 from sgloc_colmap.errors import InputError
-from sgloc_colmap.io import matrix_from_rigid, parse_poses
+from sgloc_colmap.io import check_writable, matrix_from_rigid, parse_poses
 
 from .rgbd_model import ConversionStats, DepthModelConf, RGBDFrame, probe_frame, read_pose_file, write_benchmark
 
@@ -135,6 +135,7 @@ def main(
     conf = conf or DepthModelConf()
     if not scene_dir.is_dir():
         raise InputError("scene folder not found", scene_dir)
+    check_writable(out_dir / "conversion.json", "output folder")
     all_sequences = sorted(p.name for p in scene_dir.glob("seq-*") if p.is_dir())
     if not all_sequences:
         raise InputError("no seq-XX folders: not a 7-Scenes scene", scene_dir)

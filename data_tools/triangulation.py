@@ -22,7 +22,8 @@ from tqdm import tqdm
 from sgloc_colmap import logger
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.features import Features, extract, match_features
-from sgloc_colmap.io import load_image, load_reconstruction, registered_images, write_pairs
+from sgloc_colmap.io import check_writable, load_image, load_reconstruction, registered_images, validate_project, \
+    write_pairs
 
 
 def pairs_from_poses(images: list[pycolmap.Image], num_neighbors: int, max_angle: float) -> list[tuple[int, int]]:
@@ -104,7 +105,11 @@ def main(
     images = registered_images(reference)
     if len(images) < 2:
         raise InputError(f"known-pose triangulation needs at least 2 registered images, found {len(images)}", model_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # every input checked before the first extraction: cameras, poses, image files (3D points are what it makes)
+    problems = validate_project(reference, image_dir, images, need_points=False)
+    if problems:
+        raise InputError("; ".join(problems), model_dir)
+    check_writable(out_dir / "points3D.bin", "triangulated model")
 
     features: dict[int, Features] = {}
     for image in tqdm(images, desc="extract", unit="img"):

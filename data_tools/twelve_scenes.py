@@ -17,6 +17,7 @@ import numpy as np
 import pycolmap
 
 from sgloc_colmap.errors import InputError
+from sgloc_colmap.io import check_writable
 
 from .rgbd_model import ConversionStats, DepthModelConf, RGBDFrame, probe_frame, read_pose_file, write_benchmark
 
@@ -87,6 +88,7 @@ def main(
     data_dir = scene_dir / "data"
     if not data_dir.is_dir():
         raise InputError("data/ folder not found", data_dir)
+    check_writable(out_dir / "conversion.json", "output folder")
     stats = ConversionStats()
     train, test = [], []
     depth_size = None

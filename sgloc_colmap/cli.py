@@ -55,12 +55,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_module(run: Callable[[argparse.Namespace], Any], args: argparse.Namespace) -> int:
-    """Run a tool module's ``run_from_args``: bad input is one line and exit code 2, not a traceback."""
+    """Run a tool module's ``run_from_args``: bad input is one line and exit code 2, Ctrl-C one line (what was done
+    is saved by the tools themselves) and exit code 130, not a traceback."""
     try:
         run(args)
     except InputError as e:
         logger.error(str(e))
         return 2
+    except KeyboardInterrupt:
+        hint = " (rerun the same command with --resume to continue)" if hasattr(args, "resume") else ""
+        logger.error(f"interrupted: what was done so far is saved{hint}")
+        return 130
     return 0
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 from .errors import InputError
@@ -27,3 +27,18 @@ def make_dataclass_conf(cls: type[Conf], conf: Conf | Mapping[str, Any] | None, 
     out = cls(**base)
     out.validate()
     return out
+
+
+def check_nested(field: str, resolve: Callable[[Any], Any], value: Any) -> None:
+    """Resolve a nested conf (a feature / segmenter / encoder preset or dict) now, so that a typo in it stops the
+    configuration's construction, not a later stage.
+
+    Raises:
+        InputError: naming ``field`` and the problem.
+    """
+    try:
+        resolve(value)
+    except InputError as e:
+        raise InputError(f"{field}: {e}") from None
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{field}: {e}") from None

@@ -16,7 +16,7 @@ import pycolmap
 
 from . import logger
 from .errors import InputError
-from .io import atomic_write, load_reconstruction, parse_image_list, parse_poses
+from .io import atomic_write, check_writable, load_reconstruction, parse_image_list, parse_poses
 
 # (metres, degrees), the thresholds reported for indoor and outdoor visual localization benchmarks.
 THRESHOLDS: tuple[tuple[float, float], ...] = (
@@ -147,6 +147,8 @@ def _finite_or_none(value):
 def main(
     gt: Path, results: Path, list_file: Path | None = None, json_out: Path | None = None, only_localized: bool = False
 ) -> dict:
+    if json_out is not None:
+        check_writable(json_out, "metrics file")
     metrics = evaluate(gt, results, list_file, only_localized)
     logger.info("\n" + format_metrics(metrics, results.name))
     if json_out is not None:

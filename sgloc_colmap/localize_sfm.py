@@ -24,10 +24,12 @@ and with a map ``submaps`` (retrieved submap ids), ``candidates``, ``chosen``, `
 ``structure`` (the structure-based pose, its inliers, and whether it stood against the map's refined pose:
 ``accepted``, ``reason``, ``change``).
 
-Batch behaviour: a query that cannot be localized gets a fallback pose (the structure-based one, else its best
-coarse pose, as hloc falls back to the top retrieved image) or none, the reason goes to the logs and the batch
-continues. Both files are replaced atomically every ``save_every`` seconds and at the end (also on Ctrl-C);
-``resume`` skips the queries already in the results file.
+Batch behaviour: the results file and its folder are checked before any work, and one run at a time writes it
+(``<results>.lock`` holds its process id). A query whose image is missing or decodes with errors, or whose
+intrinsics are invalid, gets no pose; one that cannot be refined gets a fallback pose (the structure-based one, else
+its best coarse pose, as hloc falls back to the top retrieved image); either way the reason goes to the logs and
+the batch continues. A repeated query name is localized once. Both files are replaced atomically every
+``save_every`` seconds and at the end (also on Ctrl-C); ``resume`` skips the queries already in the results file.
 
 CLI: ``sgloc localize --map MAP_DIR --queries LIST --images DIR --results FILE [--retrieval PAIRS]
 [--refine pnp|icomma|none] [--topk K] [--conf PRESET] [--photos N ...] [--resume]``;
@@ -41,6 +43,7 @@ import argparse
 import dataclasses
 import functools
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,8 +54,8 @@ from tqdm import tqdm
 
 from . import logger
 from .errors import InputError
-from .io import load_image, load_reconstruction, logs_path_for, parse_image_lists, parse_poses, parse_retrieval, \
-    read_logs, write_logs, write_poses
+from .io import camera_problem, check_writable, load_image, load_reconstruction, logs_path_for, owned_by_this_run, \
+    parse_image_lists, parse_poses, parse_retrieval, read_logs, write_logs, write_poses
 from .localization import REFINE_MODES, Localizer, LocalizerConf, confs, make_conf
 from .localization.structure import StructureLocalizer, StructurePose, inliers_under
 from .mapping.splat_map import MAP_JSON
@@ -133,6 +136,10 @@ def localize_query(session: Session, name: str, camera: pycolmap.Camera) -> tupl
     """
     start = time.perf_counter()
     timings: dict[str, float] = {}
+    why = camera_problem(camera)
+    if why:  # a pose from wrong intrinsics would be wrong without a sign of it
+        return None, {**no_matches_log([]), "success": False, "timings": {"total": 0.0},
+                      "reason": f"not localized: invalid intrinsics in the query list ({why})"}
     names = None
     if session.pairs is not None:
         names = session.pairs.get(name)
@@ -182,10 +189,15 @@ def localize_with_map(session: Session, name: str, camera: pycolmap.Camera, name
 
     if names is not None and not coarse:
         return fallback(why)
+    loaded = time.perf_counter()
     try:
-        loaded = time.perf_counter()
         image, camera = load_image(session.image_dir / name, camera)
-        timings["load"] = time.perf_counter() - loaded
+    except InputError as e:  # nothing to localize: no pose rather than a guess
+        timings["total"] = time.perf_counter() - start
+        return None, {**log, **ours, "submaps": [], "candidates": coarse, "chosen": None, "success": False,
+                      "reason": f"not localized: {e}", "retrieval": None, "timings": timings}
+    timings["load"] = time.perf_counter() - loaded
+    try:
         out = localizer.localize(image, camera, coarse or None, None if structure_ret is None else
                                  StructurePose.from_log(structure_ret, log, session.structure.reconstruction))
     except InputError as e:
@@ -315,18 +327,39 @@ def main(
     """
     if results is None:
         raise InputError("a results file path is required")
-    results = Path(results)
-    query_list = parse_image_lists(queries, with_intrinsics=True)
-    session = open_session(reference_sfm, retrieval, features, matches, ransac_thresh, covisibility_clustering,
-                           config, map, images, make_conf(conf, refine=refine, topk=topk, photos=photos),
-                           photos_model, photos_images)
+    results = check_writable(results, "results file")
+    check_writable(logs_path_for(results), "logs file")
+    query_list = unique_queries(parse_image_lists(queries, with_intrinsics=True))
+    localizer_conf = make_conf(conf, refine=refine, topk=topk, photos=photos)
+    with owned_by_this_run(results):
+        session = open_session(reference_sfm, retrieval, features, matches, ransac_thresh, covisibility_clustering,
+                               config, map, images, localizer_conf, photos_model, photos_images)
+        localizer = session.localizer
+        logs: dict[str, Any] = {
+            "features": features, "matches": matches, "retrieval": retrieval, "loc": {},
+            "reference_sfm": reference_sfm if isinstance(reference_sfm, (str, Path)) else None,
+            "map": None if localizer is None else str(localizer.map_dir),
+            "conf": None if localizer is None else dataclasses.asdict(localizer.conf)}
+        return run_batch(session, query_list, results, logs, resume, prepend_camera_name, save_every)
+
+
+def unique_queries(query_list: list[tuple[str, pycolmap.Camera]]) -> list[tuple[str, pycolmap.Camera]]:
+    """The query list without repeated names (the first entry of each kept, the others named in a warning)."""
+    seen: dict[str, pycolmap.Camera] = {}
+    for name, camera in query_list:
+        seen.setdefault(name, camera)
+    if len(seen) < len(query_list):
+        repeated = sorted({n for n, _ in query_list if [m for m, _ in query_list].count(n) > 1})
+        logger.warning(f"{len(query_list) - len(seen)} repeated query names, each localized once: "
+                       + ", ".join(repeated[:5]) + (" ..." if len(repeated) > 5 else ""))
+    return list(seen.items())
+
+
+def run_batch(session: Session, query_list: list[tuple[str, pycolmap.Camera]], results: Path, logs: dict[str, Any],
+              resume: bool, prepend_camera_name: bool, save_every: float) -> dict[str, Any]:
+    """Localize the queries not yet in ``results`` (with ``resume``), saving results and logs as they come."""
     localizer = session.localizer
     poses: dict[str, pycolmap.Rigid3d] = {}
-    logs: dict[str, Any] = {
-        "features": features, "matches": matches, "retrieval": retrieval, "loc": {},
-        "reference_sfm": reference_sfm if isinstance(reference_sfm, (str, Path)) else None,
-        "map": None if localizer is None else str(localizer.map_dir),
-        "conf": None if localizer is None else dataclasses.asdict(localizer.conf)}
     if resume and results.is_file():
         poses = parse_poses(results)
         if logs_path_for(results).is_file():

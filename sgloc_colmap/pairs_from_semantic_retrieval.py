@@ -29,7 +29,7 @@ import pycolmap
 
 from . import logger
 from .errors import InputError
-from .io import load_reconstruction, parse_image_list, parse_image_lists, read_image, write_pairs
+from .io import check_writable, load_reconstruction, parse_image_list, parse_image_lists, read_image, write_pairs
 from .retrieval import Retrieval, SemanticRetriever
 from .submaps import MapView, Submap
 
@@ -141,6 +141,7 @@ def main(map_dir: str | Path, output: str | Path, num_matched: int = 10,
     Raises:
         InputError: no queries named, a missing list or model, no database image left.
     """
+    check_writable(output, "pairs file")
     retriever = SemanticRetriever.load(map_dir)
     image_dir = Path(images) if images is not None else retriever.views.image_dir
     query_items = resolve_queries(queries, query_prefix, query_list, image_dir)

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
+import subprocess
 from pathlib import Path
+
+import cv2
 
 import numpy as np
 import pytest
@@ -74,26 +79,109 @@ def test_batch_writes_hloc_results_and_logs(scene, tmp_path):
     assert logs["loc"].keys() == stored["loc"].keys()
 
 
+def corrupt_copies(source: Path, folder: Path) -> dict[str, Path]:
+    """Damaged copies of a good query image, one per kind of damage a decoder meets."""
+    data = source.read_bytes()
+    ok, jpeg = cv2.imencode(".jpg", cv2.imread(str(source)))
+    jpeg = jpeg.tobytes()
+    damaged = bytearray(jpeg)
+    damaged[len(jpeg) // 2: len(jpeg) // 2 + 300] = bytes(300)
+    files = {"truncated.png": data[: len(data) // 2], "garbage.png": b"not an image",
+             "truncated.jpg": jpeg[: len(jpeg) * 2 // 3], "zeroed.jpg": bytes(damaged), "empty.jpg": b""}
+    for name, content in files.items():
+        (folder / name).write_bytes(content)
+    return {name: folder / name for name in files}
+
+
 def test_bad_queries_are_logged_and_the_batch_continues(scene, tmp_path):
-    images = scene["images"]
-    (images / "broken.png").write_bytes(b"not an image")
+    images = tmp_path / "images"
+    shutil.copytree(scene["images"], images)
+    corrupt_copies(images / "seq-a/q1.png", images)
+    good = f"PINHOLE {WIDTH} {HEIGHT} 130.0 130.0 {WIDTH / 2} {HEIGHT / 2}"
+    bad_intrinsics = {"negative_focal.png": f"PINHOLE {WIDTH} {HEIGHT} -130.0 130.0 {WIDTH / 2} {HEIGHT / 2}",
+                      "far_centre.png": f"PINHOLE {WIDTH} {HEIGHT} 130.0 130.0 {40 * WIDTH} {HEIGHT / 2}",
+                      "fisheye.png": f"OPENCV_FISHEYE {WIDTH} {HEIGHT} 130 130 {WIDTH / 2} {HEIGHT / 2} 0 0 0 0"}
+    for name in bad_intrinsics:
+        shutil.copy(images / "seq-a/q1.png", images / name)
+    damaged = ["truncated.png", "garbage.png", "truncated.jpg", "zeroed.jpg", "empty.jpg", "missing.png"]
     queries = tmp_path / "queries.txt"
-    queries.write_text(f"seq-a/q1.png {INTRINSICS}\nmissing.png {INTRINSICS}\nbroken.png {INTRINSICS}\n"
-                       f"seq-a/q2.png PINHOLE 200 150 130 130 100 75\nunpaired.png {INTRINSICS}\n")
+    queries.write_text(f"seq-a/q1.png {good}\n" + "".join(f"{n} {good}\n" for n in damaged)
+                       + "".join(f"{n} {i}\n" for n, i in bad_intrinsics.items())
+                       + f"seq-a/q2.png PINHOLE 200 150 130 130 100 75\nunpaired.png {good}\n")
     pairs = tmp_path / "pairs.txt"
-    write_pairs(pairs, [(q, "view_02.png") for q in ("seq-a/q1.png", "missing.png", "broken.png", "seq-a/q2.png")])
+    write_pairs(pairs, [(q, "view_02.png") for q in ["seq-a/q1.png", *damaged, *bad_intrinsics, "seq-a/q2.png"]])
     results = tmp_path / "results.txt"
     localize_sfm.main(scene["map"], queries, pairs, None, None, results, images=images, refine="none")
     logs = read_logs(results)["loc"]
     assert logs["seq-a/q1.png"]["success"]
     assert "image not found" in logs["missing.png"]["reason"]
-    assert "cannot decode" in logs["broken.png"]["reason"]
+    for name in ("truncated.png", "garbage.png", "empty.jpg"):
+        assert "cannot decode" in logs[name]["reason"], name
+    for name in ("truncated.jpg", "zeroed.jpg"):  # libjpeg returns pixels and only complains on stderr
+        assert "decodes with errors" in logs[name]["reason"], name
+    for name in bad_intrinsics:
+        assert "invalid intrinsics" in logs[name]["reason"], name
     assert "intrinsics say 200x150" in logs["seq-a/q2.png"]["reason"]
     assert "not in the retrieval pairs" in logs["unpaired.png"]["reason"]
-    poses = parse_poses(results)
-    # bad images fall back to their top retrieved image's pose; a query without candidates gets no pose
-    assert set(poses) == {"q1.png", "missing.png", "broken.png", "q2.png"}
-    assert np.allclose(matrix_from_rigid(poses["missing.png"]), view_pose(2), atol=1e-5)
+    assert all(not logs[n]["success"] and logs[n]["reason"].startswith("not localized")
+               for n in [*damaged, *bad_intrinsics])
+    # only the readable query gets a pose: a guess for an unreadable image would pass for a result
+    assert set(parse_poses(results)) == {"q1.png"}
+
+
+def test_outputs_are_checked_before_any_work(scene, tmp_path, monkeypatch):
+    called = []
+    monkeypatch.setattr(localize_sfm, "open_session", lambda *a: called.append(a))
+    folder = tmp_path / "existing"
+    folder.mkdir()
+    with pytest.raises(InputError, match="names an existing folder"):
+        run(scene, folder)
+    read_only = tmp_path / "read_only"
+    read_only.mkdir()
+    read_only.chmod(0o555)
+    try:
+        if os.access(read_only, os.W_OK):
+            pytest.skip("running as a user who can write anywhere")
+        with pytest.raises(InputError, match="cannot write the results file here"):
+            run(scene, read_only / "results.txt")
+    finally:
+        read_only.chmod(0o755)
+    assert not called
+
+
+def test_root_cannot_write_a_read_only_mount_either(scene, tmp_path):
+    """As root, permissions do not stop writes; a file where the folder should be does."""
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file, not a folder")
+    with pytest.raises(InputError, match="cannot write the results file here"):
+        run(scene, blocker / "sub" / "results.txt")
+
+
+def test_one_run_at_a_time_per_results_file(scene, tmp_path):
+    results = tmp_path / "results.txt"
+    other = subprocess.Popen(["sleep", "30"])
+    try:
+        Path(f"{results}.lock").write_text(str(other.pid))
+        with pytest.raises(InputError, match=f"another run \\(pid {other.pid}\\) is writing this file"):
+            run(scene, results, refine="none")
+    finally:
+        other.kill()
+        other.wait()
+    run(scene, results, refine="none")  # the lock of a process that is gone is taken over
+    assert len(parse_poses(results)) == 3 and not Path(f"{results}.lock").exists()
+
+
+def test_query_list_names(scene, tmp_path, caplog):
+    globby = tmp_path / "q[1].txt"  # glob characters in a name that exists
+    globby.write_text(f"seq-a/q0.png {INTRINSICS}\nseq-a/q0.png {INTRINSICS}\nseq-a/q1.png {INTRINSICS}\n")
+    results = tmp_path / "results.txt"
+    with caplog.at_level("WARNING"):
+        logs = run(scene, results, queries=globby, refine="none")
+    assert list(logs["loc"]) == ["seq-a/q0.png", "seq-a/q1.png"] and "1 repeated query names" in caplog.text
+    spaced = tmp_path / "spaced.txt"
+    spaced.write_text(f"my image.png {INTRINSICS}\n")
+    with pytest.raises(InputError, match="spaced.txt:1: the image name contains a space"):
+        run(scene, results, queries=spaced)
 
 
 def test_resume_skips_localized_queries(scene, tmp_path, monkeypatch):

@@ -374,7 +374,7 @@ def test_bad_input_is_rejected_before_training(project, tmp_path, no_training):
         rec.cameras[2] = pycolmap.Camera(model="OPENCV_FISHEYE", width=WIDTH, height=HEIGHT,
                                          params=[FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2, 0, 0, 0, 0], camera_id=2)
     _edit_model(p["colmap"], fisheye)
-    with pytest.raises(InputError, match="unsupported model OPENCV_FISHEYE"):
+    with pytest.raises(InputError, match="camera model OPENCV_FISHEYE is not supported"):
         run(overwrite=True)
     _edit_model(p["colmap"], lambda rec: [rec.delete_point3D(i) for i in list(rec.points3D)])
     with pytest.raises(InputError, match="no 3D points"):

@@ -11,6 +11,8 @@ from ..errors import InputError
 
 MODEL_FILES = ("cameras", "images", "points3D")
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
+# Perspective models that COLMAP's undistorter maps to PINHOLE without losing much of the image.
+SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 
 
 def find_model_format(path: Path) -> str | None:
@@ -32,12 +34,56 @@ def load_reconstruction(path: str | Path) -> pycolmap.Reconstruction:
         raise InputError("not a folder (expected a COLMAP model with cameras, images and points3D files)", path)
     if find_model_format(path) is None:
         raise InputError("not a COLMAP model: no cameras/images/points3D .bin or .txt files", path)
+    if find_model_format(path) == ".txt":
+        check_text_model(path)
     reconstruction = pycolmap.Reconstruction()
     try:
         reconstruction.read(path)
     except (ValueError, RuntimeError) as e:
         raise InputError(f"cannot read the COLMAP model: {e}", path)
     return reconstruction
+
+
+def check_text_model(path: Path) -> None:
+    """Check a text model's cameras and image poses line by line, so that a bad value is reported with its file and
+    line (pycolmap's reader stops at an internal check that names neither).
+
+    Raises:
+        InputError: a camera line with an unknown model, a wrong parameter count or non-finite values; an image
+            line with too few fields, non-numbers, NaN / INF or a zero quaternion, or an unknown camera id.
+    """
+    from .hloc_files import camera_from_fields  # the query lists' camera check, the same fields
+
+    cameras_txt, images_txt = path / "cameras.txt", path / "images.txt"
+    camera_ids = set()
+    for lineno, line in enumerate(cameras_txt.read_text().splitlines(), start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) < 4:
+            raise InputError("expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...'", cameras_txt, lineno)
+        camera_from_fields(fields[1], fields[2], fields[3], fields[4:], cameras_txt, lineno)
+        camera_ids.add(fields[0])
+    lines = [(n, line) for n, line in enumerate(images_txt.read_text().splitlines(), start=1)
+             if not line.startswith("#")]
+    for lineno, line in lines[0::2]:  # each image: its pose line, then its (possibly empty) points line
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) < 10:
+            raise InputError("expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'", images_txt, lineno)
+        try:
+            values = np.array(fields[1:8], dtype=np.float64)
+        except ValueError:
+            raise InputError(f"image {fields[0]} ({fields[9]}): pose values must be numbers: "
+                             f"{' '.join(fields[1:8])}", images_txt, lineno)
+        if not np.all(np.isfinite(values)):
+            raise InputError(f"image {fields[0]} ({fields[9]}): its pose contains NaN or INF", images_txt, lineno)
+        if np.linalg.norm(values[:4]) < 1e-8:
+            raise InputError(f"image {fields[0]} ({fields[9]}): its quaternion has zero norm", images_txt, lineno)
+        if fields[8] not in camera_ids:
+            raise InputError(f"image {fields[0]} ({fields[9]}): camera {fields[8]} is not in cameras.txt", images_txt,
+                             lineno)
 
 
 def intrinsics_matrix(camera: pycolmap.Camera) -> np.ndarray:
@@ -89,8 +135,39 @@ def registered_images(reconstruction: pycolmap.Reconstruction) -> list[pycolmap.
     return sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name)
 
 
-def validate_project(reconstruction: pycolmap.Reconstruction, image_dir: str | Path) -> list[str]:
-    """Problems that would stop mapping from this project: empty model, invalid cameras, missing images.
+def camera_problem(camera: pycolmap.Camera) -> str | None:
+    """Why ``camera`` cannot be used (unsupported model, wrong parameter count, non-finite or implausible values:
+    a focal length outside 0.1-10x the image size, a principal point outside the image), or None."""
+    if camera.model.name not in SUPPORTED_MODELS:
+        return (f"the camera model {camera.model.name} is not supported (supported: {', '.join(SUPPORTED_MODELS)}; "
+                "undistort fisheye images first)")
+    if min(camera.width, camera.height) <= 0:
+        return f"image size must be positive, got {camera.width}x{camera.height}"
+    if not camera.verify_params():
+        expected = len(pycolmap.Camera.create_from_model_name(0, camera.model.name, 1.0, 1, 1).params)
+        return f"camera model {camera.model.name} takes {expected} parameters, got {len(camera.params)}"
+    if not np.all(np.isfinite(camera.params)):
+        return "camera parameters must be finite"
+    if camera.has_bogus_params(0.1, 10.0, 2.0):
+        return (f"implausible {camera.model.name} parameters {np.round(camera.params, 3).tolist()} for "
+                f"{camera.width}x{camera.height} (focal lengths must be 0.1-10x the image size, the principal point "
+                "inside the image)")
+    return None
+
+
+def pose_problem(image: pycolmap.Image) -> str | None:
+    """Why the registered ``image``'s pose cannot be used (NaN / INF values), or None."""
+    pose = image.cam_from_world()
+    if not (np.all(np.isfinite(pose.rotation.quat)) and np.all(np.isfinite(pose.translation))):
+        return f"image {image.image_id} ({image.name}): its pose contains NaN or INF"
+    return None
+
+
+def validate_project(reconstruction: pycolmap.Reconstruction, image_dir: str | Path,
+                     images: list[pycolmap.Image] | None = None, need_points: bool = True) -> list[str]:
+    """Problems that would stop mapping from this project: empty model, no 3D points (unless not ``need_points``),
+    unsupported or invalid cameras, non-finite poses, missing images; ``images``: only those (default: every
+    registered image).
 
     Returns:
         One human-readable line per problem (empty when the project is usable).
@@ -102,13 +179,17 @@ def validate_project(reconstruction: pycolmap.Reconstruction, image_dir: str | P
     registered = registered_images(reconstruction)
     if not registered:
         problems.append("the model has no registered images")
-    if reconstruction.num_points3D() == 0:
+    if need_points and reconstruction.num_points3D() == 0:
         problems.append("the model has no 3D points (run `sgloc convert triangulate` first)")
-    for camera_id, camera in reconstruction.cameras.items():
-        if not camera.verify_params() or camera.has_bogus_params(0.1, 10.0, 2.0) or camera.width <= 0:
-            problems.append(f"camera {camera_id} ({camera.model.name} {camera.width}x{camera.height}) has invalid parameters")
+    images = registered if images is None else images
+    for camera_id in sorted({im.camera_id for im in images}):
+        why = camera_problem(reconstruction.cameras[camera_id])
+        if why:
+            problems.append(f"camera {camera_id}: {why}")
+    problems += [why for why in map(pose_problem, images) if why]
     if image_dir.is_dir():
-        for image in registered:
-            if not (image_dir / image.name).is_file():
-                problems.append(f"{image_dir / image.name}: image of the model is missing")
+        missing = [im.name for im in images if not (image_dir / im.name).is_file()]
+        if missing:
+            problems.append(f"{image_dir}: {len(missing)} image(s) of the model are missing: "
+                            + ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else ""))
     return problems

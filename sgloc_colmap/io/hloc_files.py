@@ -12,12 +12,13 @@ Every writer replaces its file atomically, so an interrupted run never leaves a 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import pickle
 import tempfile
 from collections import defaultdict
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,65 @@ def atomic_write(path: str | Path, data: str | bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def check_writable(path: str | Path, what: str = "output file") -> Path:
+    """Check, before any work, that ``path`` can be written: not a folder, and its folder (created if needed)
+    accepts new files.
+
+    Raises:
+        InputError: it names a folder, or its folder cannot be created or written.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"the {what} names an existing folder (give a file name)", path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as e:
+        raise InputError(f"cannot write the {what} here ({e.strerror or e}); choose another folder", path)
+    return path
+
+
+@contextlib.contextmanager
+def owned_by_this_run(path: str | Path) -> Iterator[Path]:
+    """Hold ``<path>.lock`` (this process's id in it) for the block, so that one run at a time writes ``path``; a
+    lock whose process is gone is taken over.
+
+    Raises:
+        InputError: another live process holds the lock.
+    """
+    lock = Path(f"{path}.lock")
+    while True:
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            break
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _alive(pid):
+                raise InputError(f"another run (pid {pid}) is writing this file; wait for it to finish, or delete "
+                                 f"{lock} if that process is not sgloc", path)
+            lock.unlink(missing_ok=True)  # stale: its run ended without cleaning up
+    with os.fdopen(fd, "w") as f:
+        f.write(str(os.getpid()))
+    try:
+        yield Path(path)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
 
 
 def _content_lines(path: Path) -> Iterable[tuple[int, str]]:
@@ -97,6 +157,9 @@ def parse_image_list(path: str | Path, with_intrinsics: bool = False) -> list:
             if len(data) < 3:
                 raise InputError("expected 'name MODEL WIDTH HEIGHT params...'", path, lineno)
             model, width, height, *params = data
+            if model not in CAMERA_MODEL_NAMES and any(f in CAMERA_MODEL_NAMES for f in data[1:]):
+                raise InputError("the image name contains a space (fields are separated by spaces, as in hloc's "
+                                 "lists: rename the file)", path, lineno)
             images.append((name, camera_from_fields(model, width, height, params, path, lineno)))
         else:
             images.append(name)
@@ -109,7 +172,8 @@ def parse_image_list(path: str | Path, with_intrinsics: bool = False) -> list:
 def parse_image_lists(paths: str | Path, with_intrinsics: bool = False) -> list:
     """Read every image list matching a glob pattern (as hloc does), e.g. ``queries/*_with_intrinsics.txt``."""
     paths = Path(paths)
-    files = sorted(paths.parent.glob(paths.name))
+    # a file that exists is read as named, even when its name holds glob characters ("q[1].txt")
+    files = [paths] if paths.is_file() else sorted(paths.parent.glob(paths.name))
     if not files:
         raise InputError("no image list matches this path", paths)
     images: list = []

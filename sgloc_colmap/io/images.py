@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
+import contextlib
 import copy
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -25,10 +29,40 @@ def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError("image not found", path)
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    with decoder_messages() as messages:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None or bgr.size == 0:
         raise InputError("cannot decode image (corrupt or unsupported format)", path)
+    problems = [line for line in messages if line.startswith(DECODER_PROBLEMS)]
+    if problems:  # libjpeg / libpng return what they could decode and only say so on stderr
+        raise InputError(f"image decodes with errors (truncated or corrupt: {problems[0]})", path)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+
+
+# What libjpeg and libpng print when they decode only part of a file, or decode damaged data.
+DECODER_PROBLEMS = ("Premature end of JPEG", "Corrupt JPEG data", "Invalid JPEG", "Bogus", "JPEG datastream",
+                    "Unsupported marker", "libpng error", "libpng warning", "IDAT", "Huffman", "Not a JPEG")
+
+
+@contextlib.contextmanager
+def decoder_messages() -> Iterator[list[str]]:
+    """Collect what C libraries write to the process's stderr (file descriptor 2) inside the block: the lines are
+    in the yielded list afterwards, and written on to stderr as well, so nothing is swallowed."""
+    lines: list[str] = []
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as captured:
+        saved = os.dup(2)
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            text = captured.read().decode(errors="replace")
+            if text:
+                sys.stderr.write(text)
+            lines += [line.strip() for line in text.splitlines() if line.strip()]
 
 
 def write_image(path: str | Path, image: np.ndarray) -> None:

@@ -15,7 +15,10 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..conf import check_nested
 from ..errors import InputError
+from ..features.conf import resolve_conf
+from ..retrieval.retriever import METHODS as RETRIEVAL_METHODS
 
 REFINE_MODES = ("pnp", "icomma", "none")
 
@@ -118,6 +121,9 @@ class LocalizerConf:
             raise InputError(f"icomma.lambda_match must be in [0, 1], got {self.icomma.lambda_match}")
         if len(self.icomma.levels) != len(self.icomma.steps) or not self.icomma.levels:
             raise InputError("icomma.levels and icomma.steps must have the same (non-zero) length")
+        if self.retrieval_method not in RETRIEVAL_METHODS:
+            raise InputError(f"retrieval_method must be one of {RETRIEVAL_METHODS}, got {self.retrieval_method!r}")
+        check_nested("features", resolve_conf, self.features)
 
 
 confs: dict[str, dict[str, Any]] = {

@@ -10,8 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..conf import make_dataclass_conf
+from ..conf import check_nested, make_dataclass_conf
 from ..errors import InputError
+from ..segmentation.segmenters import resolve_segmenter_conf
 
 
 @dataclass
@@ -95,6 +96,7 @@ class MappingConf:
             raise InputError(f"lambda_depth must be >= 0, got {self.lambda_depth}")
         if self.checkpoint_every < 1:
             raise InputError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        check_nested("segmenter", resolve_segmenter_conf, self.segmenter)
 
     def at(self, fraction: float) -> int:
         """Iteration number of a schedule fraction."""

@@ -14,10 +14,8 @@ from torch import Tensor
 
 from .. import logger
 from ..errors import InputError
-from ..io import intrinsics_matrix, load_image, matrix_from_rigid, parse_image_list, registered_images
-
-# Perspective models that COLMAP's undistorter maps to PINHOLE without losing much of the image.
-SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+from ..io import intrinsics_matrix, load_image, matrix_from_rigid, parse_image_list, registered_images, \
+    validate_project
 
 
 @dataclass
@@ -86,32 +84,14 @@ def select_images(reconstruction: pycolmap.Reconstruction, every: int | None = N
 
 def check_project(reconstruction: pycolmap.Reconstruction, image_dir: Path, images: list[pycolmap.Image],
                   model_path: Path) -> None:
-    """Reject a project that cannot be mapped: empty model, unsupported or invalid cameras, missing images.
+    """Reject a project that cannot be mapped (:func:`~sgloc_colmap.io.validate_project` on the selected images).
 
     Raises:
-        InputError naming the model or image folder and every problem found.
+        InputError naming the model and every problem found.
     """
-    if not registered_images(reconstruction):
-        raise InputError("the model has no registered images", model_path)
-    if reconstruction.num_points3D() == 0:
-        raise InputError("the model has no 3D points (run `sgloc convert triangulate` first)", model_path)
-    if not image_dir.is_dir():
-        raise InputError("image folder not found", image_dir)
-    problems = []
-    for camera_id in sorted({im.camera_id for im in images}):
-        camera = reconstruction.cameras[camera_id]
-        if camera.model.name not in SUPPORTED_MODELS:
-            problems.append(f"camera {camera_id} has the unsupported model {camera.model.name} "
-                            f"(supported: {', '.join(SUPPORTED_MODELS)}; undistort fisheye images first)")
-        elif (not camera.verify_params() or camera.has_bogus_params(0.1, 10.0, 2.0)
-              or min(camera.width, camera.height) <= 0):
-            problems.append(f"camera {camera_id} ({camera.model.name} {camera.width}x{camera.height}) "
-                            "has invalid parameters")
+    problems = validate_project(reconstruction, image_dir, images)
     if problems:
         raise InputError("; ".join(problems), model_path)
-    missing = [im.name for im in images if not (image_dir / im.name).is_file()]
-    if missing:
-        raise InputError(f"{len(missing)} image(s) of the model are missing: {_few(missing)}", image_dir)
 
 
 def load_views(reconstruction: pycolmap.Reconstruction, image_dir: Path, images: list[pycolmap.Image],

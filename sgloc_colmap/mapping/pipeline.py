@@ -22,7 +22,7 @@ import torch
 
 from .. import __version__, logger
 from ..errors import InputError
-from ..io import load_reconstruction, registered_images
+from ..io import check_writable, load_reconstruction, registered_images
 from ..segmentation import Segmenter, make_segmenter
 from ..threads import limit_threads
 from .config import PRESETS, make_conf
@@ -55,6 +55,7 @@ def check_map_dir(out: Path, resume: bool, overwrite: bool) -> None:
     if holds_map and not (resume or overwrite):
         raise InputError("the directory already holds a map: pass --resume to continue it or --overwrite to "
                          "replace it", out)
+    check_writable(out / MAP_JSON, "map directory")  # found now, not when the trained map is written
 
 
 def load_segmenter(conf: str | dict | None) -> Segmenter:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..conf import make_dataclass_conf
+from ..conf import check_nested, make_dataclass_conf
 from ..errors import InputError
 
 
@@ -49,6 +49,12 @@ class RetrievalConf:
             raise InputError(f"dim ({self.dim}) must be a multiple of heads ({self.heads})")
         if not (self.tau > 0 and self.lr > 0 and 0 <= self.instance_dropout < 1):
             raise InputError("tau and lr must be > 0 and instance_dropout in [0, 1)")
+        from ..segmentation.segmenters import resolve_segmenter_conf  # the encoders import this module
+        from .encoders import resolve_encoder_conf
+
+        if self.segmenter is not None:
+            check_nested("segmenter", resolve_segmenter_conf, self.segmenter)
+        check_nested("encoder", resolve_encoder_conf, self.encoder)
 
 
 def make_retrieval_conf(conf: RetrievalConf | dict[str, Any] | None = None, **overrides: Any) -> RetrievalConf:
