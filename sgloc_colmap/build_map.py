@@ -16,6 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from . import logger, mapping
+from .conf import add_conf_arguments, conf_from_args
+from .errors import InputError
+from .mapping.config import PRESETS
+from .mapping.pipeline import default_preset
 from .mapping.splat_map import MAP_JSON, read_map_info
 from .retrieval import make_retrieval_conf, train_retrieval
 from .retrieval.storage import INFO as RETRIEVAL_INFO
@@ -76,6 +80,9 @@ def main(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     mapping.add_arguments(parser)
+    add_conf_arguments(parser, PRESETS)
+    parser.epilog = ("--set takes MappingConf fields (--set iterations=500), and submaps.FIELD / retrieval.FIELD for "
+                     "SubmapConf / RetrievalConf (--set retrieval.epochs=200); `sgloc config show map` lists them.")
     parser.add_argument("--submap-interval", type=float, default=None,
                         help="metres between sampled submap poses (default: camera extent / 8)")
     parser.add_argument("--submap-side", type=float, default=None,
@@ -86,9 +93,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    submaps = {k: v for k, v in (("interval", args.submap_interval), ("side", args.submap_side)) if v is not None}
-    return main(args.colmap, args.images, args.out, args.preset, args.max_side, args.iterations, args.every,
-                args.image_list, args.seed, args.resume, args.overwrite, submaps=submaps,
+    conf = conf_from_args(args, PRESETS)
+    if args.preset and conf.get("preset", args.preset) != args.preset:
+        raise InputError(f"--preset {args.preset} and --conf {conf['preset']} name different presets")
+    conf.setdefault("preset", args.preset or default_preset())
+    submaps = {**conf.pop("submaps", {}), **{k: v for k, v in (("interval", args.submap_interval),
+                                                                ("side", args.submap_side)) if v is not None}}
+    retrieval = conf.pop("retrieval", None)
+    return main(args.colmap, args.images, args.out, conf, args.max_side, args.iterations, args.every,
+                args.image_list, args.seed, args.resume, args.overwrite, submaps=submaps, retrieval=retrieval,
                 train_retrieval_model=not args.no_retrieval)
 
 

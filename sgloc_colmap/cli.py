@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sgloc_colmap {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _convert_parser(subparsers)
-    from . import build_map, demo, localize_sfm, pairs_from_semantic_retrieval, submaps
+    from . import build_map, config_show, demo, localize_sfm, pairs_from_semantic_retrieval, submaps
 
     for name, module, help_text in (
         ("map", build_map, "build a semantic 3DGS map (splats, submaps, retrieval model) from a COLMAP project"),
@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("localize", localize_sfm, "localize query images against a map (hloc results file and logs)"),
         ("evaluate", evaluate, "median errors and recalls of a results file (hloc protocol)"),
         ("demo", demo, "run the pipeline on a generated scene"),
+        ("config", config_show, "show the resolved configuration of map or localize (--conf, --set)"),
     ):
         _add_module_command(subparsers, name, module, help_text)
     return parser

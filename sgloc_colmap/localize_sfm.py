@@ -32,7 +32,8 @@ the batch continues. A repeated query name is localized once. Both files are rep
 ``save_every`` seconds and at the end (also on Ctrl-C); ``resume`` skips the queries already in the results file.
 
 CLI: ``sgloc localize --map MAP_DIR --queries LIST --images DIR --results FILE [--retrieval PAIRS]
-[--refine pnp|icomma|none] [--topk K] [--conf PRESET] [--photos N ...] [--resume]``;
+[--refine pnp|icomma|none] [--topk K] [--conf PRESET_OR_JSON] [--set FIELD=VALUE ...] [--photos N ...] [--resume]``
+(``--refine`` / ``--topk`` / ``--photos`` override ``--conf`` and ``--set``);
 ``python -m sgloc_colmap.localize_sfm`` also takes hloc's flags (``--reference_sfm --queries --features --matches
 --retrieval --results --ransac_thresh --covisibility_clustering --prepend_camera_name``).
 """
@@ -53,6 +54,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import logger
+from .conf import add_conf_arguments, conf_from_args
 from .errors import InputError
 from .io import camera_problem, check_writable, load_image, load_reconstruction, logs_path_for, owned_by_this_run, \
     parse_image_lists, parse_poses, parse_retrieval, read_logs, write_logs, write_poses
@@ -413,7 +415,7 @@ def add_arguments(parser: argparse.ArgumentParser, hloc_flags: bool = False) -> 
                         "instead of semantic retrieval")
     parser.add_argument("--refine", choices=REFINE_MODES, help="fine stage (default: pnp)")
     parser.add_argument("--topk", type=int, help="coarse candidates per query (default: 5)")
-    parser.add_argument("--conf", choices=sorted(confs), help="localizer preset (--refine/--topk override it)")
+    add_conf_arguments(parser, confs)
     parser.add_argument("--photos", type=int, help="finish with this many mapping photos nearest to the refined "
                         "pose and the 10 (photo_retrieved) nearest to the coarse candidates, 2D-3D through the map's "
                         "COLMAP points (default: the preset's; pnp+photos: 3; 0: no finish)")
@@ -435,7 +437,8 @@ def run_from_args(args: argparse.Namespace) -> None:
          getattr(args, "features", None), getattr(args, "matches", None), args.results,
          prepend_camera_name=args.prepend_camera_name, **hloc,
          map=args.map_dir if reference_sfm is not None else None, images=args.images, refine=args.refine,
-         topk=args.topk, resume=args.resume, conf=args.conf, photos=args.photos, photos_model=args.photos_model,
+         topk=args.topk, resume=args.resume, conf=conf_from_args(args, confs), photos=args.photos,
+         photos_model=args.photos_model,
          photos_images=args.photos_images)
 
 

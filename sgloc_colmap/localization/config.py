@@ -15,7 +15,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..conf import check_nested
+from ..conf import check_nested, unknown_fields
 from ..errors import InputError
 from ..features.conf import resolve_conf
 from ..retrieval.retriever import METHODS as RETRIEVAL_METHODS
@@ -162,9 +162,9 @@ def make_conf(conf: LocalizerConf | str | dict[str, Any] | None = None, **overri
     icomma = dict(base.pop("icomma", None) or {})
     for name, fields in (("localizer", LocalizerConf), ("icomma", IcommaConf)):
         given = base if name == "localizer" else icomma
-        unknown = sorted(set(given) - {f.name for f in dataclasses.fields(fields)})
-        if unknown:
-            raise InputError(f"unknown {name} option(s): {', '.join(unknown)}")
+        error = unknown_fields(name, given, (f.name for f in dataclasses.fields(fields)))
+        if error:
+            raise error
     for key in ("levels", "steps"):
         if key in icomma:
             icomma[key] = tuple(icomma[key])

@@ -133,12 +133,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def make_conf(preset: str | dict | MappingConf = "cpu", **overrides: Any) -> MappingConf:
-    """A MappingConf from a preset name (see PRESETS), a dict of fields or a MappingConf, plus overrides.
+    """A MappingConf from a preset name (see PRESETS), a dict of fields (``"preset"`` picks the base, else the
+    dataclass defaults) or a MappingConf, plus overrides.
 
     Overrides whose value is None are ignored, so that unset CLI options keep the preset's values.
     """
-    if isinstance(preset, str):
-        if preset not in PRESETS:
-            raise InputError(f"unknown mapping preset {preset!r}; expected one of {', '.join(PRESETS)}")
-        preset = PRESETS[preset]
+    if isinstance(preset, dict) and "preset" in preset:
+        fields = dict(preset)
+        preset = {**preset_fields(fields.pop("preset")), **fields}
+    elif isinstance(preset, str):
+        preset = preset_fields(preset)
     return make_dataclass_conf(MappingConf, preset, overrides, "mapping")
+
+
+def preset_fields(name: str) -> dict[str, Any]:
+    if name not in PRESETS:
+        raise InputError(f"unknown mapping preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return dict(PRESETS[name])

@@ -128,7 +128,8 @@ def main(
         "source": {"colmap": str(colmap.resolve()), "images": str(images.resolve()),
                    "num_registered": len(registered_images(reconstruction)),
                    "num_points3D": reconstruction.num_points3D()},
-        "preset": preset if isinstance(preset, str) else "custom",
+        "preset": preset if isinstance(preset, str) else preset.get("preset", "custom") if isinstance(preset, dict)
+        else "custom",
         "configuration": configuration,
         "images": {"train": [v.name for v in trainer.train_views], "heldout": [v.name for v in trainer.heldout_views],
                    "width": views[0].width, "height": views[0].height},

@@ -1,0 +1,61 @@
+"""``sgloc config show map|localize [--conf PRESET_OR_JSON] [--set FIELD=VALUE ...]``: the configuration a command
+would run with, every field with its value and its doc.
+
+``map`` shows :class:`~sgloc_colmap.mapping.MappingConf` and, under ``submaps.`` / ``retrieval.``, the SubmapConf and
+RetrievalConf that ``sgloc map`` builds next; ``localize`` shows :class:`~sgloc_colmap.localization.LocalizerConf`
+(``icomma.`` its IcommaConf). The same ``--conf`` / ``--set`` as those commands; a typo stops with the closest field.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from .conf import add_conf_arguments, conf_from_args, describe
+
+STAGES = ("map", "localize")
+
+
+def main(stage: str, conf: dict[str, Any] | None = None) -> list[str]:
+    """The lines of the resolved conf of ``stage`` ("map" or "localize") from a ``--conf`` / ``--set`` dict."""
+    conf = dict(conf or {})
+    if stage == "localize":
+        from .localization import make_conf
+
+        lines = describe(make_conf(conf or None))
+    else:
+        from .mapping.config import make_conf
+        from .mapping.pipeline import default_preset
+        from .retrieval import make_retrieval_conf
+        from .submaps import make_submap_conf
+
+        submaps, retrieval = conf.pop("submaps", None), conf.pop("retrieval", None)
+        conf.setdefault("preset", default_preset())
+        lines = [f"# preset {conf['preset']}", *describe(make_conf(conf)),
+                 *describe(make_submap_conf(submaps), "submaps."), *describe(make_retrieval_conf(retrieval), "retrieval.")]
+    print("\n".join(lines))
+    return lines
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .localization import confs
+    from .mapping.config import PRESETS
+
+    parser.add_argument("action", choices=("show",), help="show: print the resolved configuration")
+    parser.add_argument("stage", choices=STAGES, help="the command whose configuration to show")
+    add_conf_arguments(parser, sorted({*confs, *PRESETS}))
+
+
+def run_from_args(args: argparse.Namespace) -> list[str]:
+    from .localization import confs
+    from .mapping.config import PRESETS
+
+    return main(args.stage, conf_from_args(args, confs if args.stage == "localize" else PRESETS))
+
+
+if __name__ == "__main__":
+    from .cli import run_module
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    raise SystemExit(run_module(run_from_args, parser.parse_args()))
