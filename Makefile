@@ -14,6 +14,7 @@ demo: $(STAMP)
 	$(VENV)/bin/sgloc demo --out outputs/demo
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python -m pytest -q
 
 clean:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU check of sgloc_colmap.render (issue 3): gsplat parity test + benchmarks/render.py on CUDA, < 4 min.
+# GPU check of sgloc_colmap.render: gsplat parity test + benchmarks/render.py on CUDA, < 4 min.
 # The device machine has torch+CUDA, nvcc, ninja, numba, pytest, but no gsplat and no network: carry the wheel.
 # Prepare once, here, in the repo root (gsplat 1.5.3 is a pure-Python wheel that JIT-compiles its CUDA code):
 #   echo /.gpu/ >> .git/info/exclude; mkdir -p .gpu; cp benchmarks/gpu_check.sh .gpu/

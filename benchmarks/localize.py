@@ -56,6 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
 
 import hloc_baseline  # noqa: E402
+
 from recipes import colmap_project, hloc_reference, steps  # noqa: E402
 from sgloc_colmap import logger  # noqa: E402
 from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs  # noqa: E402

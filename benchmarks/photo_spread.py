@@ -33,6 +33,7 @@ sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
 
 import hloc_baseline  # noqa: E402
 import localize  # noqa: E402
+
 from recipes import steps  # noqa: E402
 from sgloc_colmap import logger  # noqa: E402
 from sgloc_colmap.evaluate import pose_errors  # noqa: E402

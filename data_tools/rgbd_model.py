@@ -187,7 +187,8 @@ def observations(
     return idx[inside], uv[inside]
 
 
-def add_posed_images(reconstruction: pycolmap.Reconstruction, frames: list[RGBDFrame], keypoints: list[np.ndarray] | None = None) -> None:
+def add_posed_images(reconstruction: pycolmap.Reconstruction, frames: list[RGBDFrame],
+                     keypoints: list[np.ndarray] | None = None) -> None:
     """Add one posed image per frame (ids from 1); frames with identical intrinsics share one camera and rig."""
     camera_ids: dict[tuple, int] = {}
     for i, frame in enumerate(frames, start=1):

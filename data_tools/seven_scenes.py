@@ -165,7 +165,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scene_dir", type=Path, help="one 7-Scenes scene, e.g. .../7scenes/redkitchen")
     parser.add_argument("out_dir", type=Path, help="receives sfm/, gt/, queries_with_intrinsics.txt, list_test.txt")
     parser.add_argument("--focal", type=float, help="RGB focal length in pixels (default 525 at 640x480)")
-    parser.add_argument("--principal-point", type=float, nargs=2, metavar=("CX", "CY"), help="default (320, 240) at 640x480")
+    parser.add_argument("--principal-point", type=float, nargs=2, metavar=("CX", "CY"),
+                        help="default (320, 240) at 640x480")
     parser.add_argument("--pgt", type=Path, nargs="+", help="pseudo-GT pose files: name qw qx qy qz tx ty tz [f]")
     parser.add_argument("--frame-step", type=int, default=1, help="use every Nth training frame for the model")
     parser.add_argument("--holdout-every", type=int, help="move every Nth training frame to the test set")

@@ -22,8 +22,14 @@ from tqdm import tqdm
 from sgloc_colmap import logger
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.features import Features, extract, match_features
-from sgloc_colmap.io import check_writable, load_image, load_reconstruction, registered_images, validate_project, \
-    write_pairs
+from sgloc_colmap.io import (
+    check_writable,
+    load_image,
+    load_reconstruction,
+    registered_images,
+    validate_project,
+    write_pairs,
+)
 
 
 def pairs_from_poses(images: list[pycolmap.Image], num_neighbors: int, max_angle: float) -> list[tuple[int, int]]:
@@ -78,7 +84,8 @@ def create_database(reference: pycolmap.Reconstruction, path: Path) -> pycolmap.
     for frame in reference.frames.values():
         db.write_frame(frame, use_frame_id=True)
     for image in reference.images.values():
-        db.write_image(pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image.image_id), use_image_id=True)
+        db.write_image(pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image.image_id),
+                       use_image_id=True)
     return db
 
 

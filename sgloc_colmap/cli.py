@@ -36,7 +36,8 @@ def _convert_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sgloc", description="Semantic localization against 3DGS maps of COLMAP projects.")
+    parser = argparse.ArgumentParser(prog="sgloc",
+                                     description="Semantic localization against 3DGS maps of COLMAP projects.")
     parser.add_argument("--version", action="version", version=f"sgloc_colmap {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _convert_parser(subparsers)

@@ -32,7 +32,8 @@ def main(stage: str, conf: dict[str, Any] | None = None) -> list[str]:
         submaps, retrieval = conf.pop("submaps", None), conf.pop("retrieval", None)
         conf.setdefault("preset", default_preset())
         lines = [f"# preset {conf['preset']}", *describe(make_conf(conf)),
-                 *describe(make_submap_conf(submaps), "submaps."), *describe(make_retrieval_conf(retrieval), "retrieval.")]
+                 *describe(make_submap_conf(submaps), "submaps."),
+                 *describe(make_retrieval_conf(retrieval), "retrieval.")]
     print("\n".join(lines))
     return lines
 

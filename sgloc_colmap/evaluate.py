@@ -55,7 +55,8 @@ def summarize(errors_t: np.ndarray, errors_r: np.ndarray) -> dict:
     return metrics
 
 
-def _match_names(predicted: dict[str, pycolmap.Rigid3d], gt_names: set[str], results: Path) -> dict[str, pycolmap.Rigid3d]:
+def _match_names(predicted: dict[str, pycolmap.Rigid3d], gt_names: set[str],
+                 results: Path) -> dict[str, pycolmap.Rigid3d]:
     """Map result names to GT image names; hloc writes bare file names unless prepend_camera_name is set."""
     by_basename: dict[str, list[str]] = {}
     for name in gt_names:

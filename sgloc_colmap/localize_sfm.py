@@ -44,7 +44,6 @@ import argparse
 import dataclasses
 import functools
 import time
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,8 +55,20 @@ from tqdm import tqdm
 from . import logger
 from .conf import add_conf_arguments, conf_from_args
 from .errors import InputError
-from .io import camera_problem, check_writable, load_image, load_reconstruction, logs_path_for, owned_by_this_run, \
-    parse_image_lists, parse_poses, parse_retrieval, read_logs, write_logs, write_poses
+from .io import (
+    camera_problem,
+    check_writable,
+    load_image,
+    load_reconstruction,
+    logs_path_for,
+    owned_by_this_run,
+    parse_image_lists,
+    parse_poses,
+    parse_retrieval,
+    read_logs,
+    write_logs,
+    write_poses,
+)
 from .localization import REFINE_MODES, Localizer, LocalizerConf, confs, make_conf
 from .localization.structure import StructureLocalizer, StructurePose, inliers_under
 from .mapping.splat_map import MAP_JSON
@@ -75,7 +86,7 @@ def is_map_dir(path: Any) -> bool:
 
 
 @dataclass
-class Session:
+class Setup:
     """What every query of a batch is localized with.
 
     Attributes:
@@ -99,13 +110,13 @@ class Session:
         return {im.name: image_id for image_id, im in self.reference.images.items()}
 
 
-def coarse_from_pairs(session: Session, names: list[str], topk: int) -> tuple[list[dict[str, Any]], str | None]:
+def coarse_from_pairs(setup: Setup, names: list[str], topk: int) -> tuple[list[dict[str, Any]], str | None]:
     """Coarse candidates from a query's retrieved reference images: their poses in the map, in file order.
 
     Returns:
         (candidates, None) or ([], why there are none).
     """
-    poses = session.localizer.reference_poses
+    poses = setup.localizer.reference_poses
     db = [name for name in names if name in poses]
     if len(db) < len(names):
         logger.debug(f"{len(names) - len(db)} retrieved images are not in the map")
@@ -130,7 +141,7 @@ def reported_log(structure_log: dict[str, Any]) -> dict[str, Any] | None:
     return clusters[structure_log["best_cluster"] or 0] if clusters else None
 
 
-def localize_query(session: Session, name: str, camera: pycolmap.Camera) -> tuple[pycolmap.Rigid3d | None, dict]:
+def localize_query(setup: Setup, name: str, camera: pycolmap.Camera) -> tuple[pycolmap.Rigid3d | None, dict]:
     """Localize one query of the batch; never raises for a bad query (the reason goes to its log entry).
 
     Returns:
@@ -143,42 +154,42 @@ def localize_query(session: Session, name: str, camera: pycolmap.Camera) -> tupl
         return None, {**no_matches_log([]), "success": False, "timings": {"total": 0.0},
                       "reason": f"not localized: invalid intrinsics in the query list ({why})"}
     names = None
-    if session.pairs is not None:
-        names = session.pairs.get(name)
+    if setup.pairs is not None:
+        names = setup.pairs.get(name)
         if names is None:
             return None, {**no_matches_log([]), "success": False, "timings": {"total": 0.0},
                           "reason": "the query is not in the retrieval pairs file"}
-    ids = session.image_ids
+    ids = setup.image_ids
     db = [ids[n] for n in names if n in ids] if names is not None else []
     structure_ret, log, why = None, no_matches_log(db), None
-    if session.structure is not None:
+    if setup.structure is not None:
         try:
-            structure_ret, log = session.structure.localize(name, camera, session.structure.db_ids(names))
+            structure_ret, log = setup.structure.localize(name, camera, setup.structure.db_ids(names))
         except InputError as e:
             why = str(e)
         timings["structure"] = time.perf_counter() - start
         if structure_ret is None and why is None:
             why = f"no PnP pose from {log.get('num_matches', 0)} 2D-3D matches"
-    if session.localizer is None:
+    if setup.localizer is None:
         pose = None if structure_ret is None else structure_ret["cam_from_world"]
         if pose is None and db and not log["covisibility_clustering"]:  # hloc's fallback: the first retrieved image
-            pose = session.reference.images[db[0]].cam_from_world()
+            pose = setup.reference.images[db[0]].cam_from_world()
         timings["total"] = time.perf_counter() - start
         return pose, {**log, "success": structure_ret is not None, "reason": why, "timings": timings}
-    return localize_with_map(session, name, camera, names, structure_ret, log, timings, start)
+    return localize_with_map(setup, name, camera, names, structure_ret, log, timings, start)
 
 
-def localize_with_map(session: Session, name: str, camera: pycolmap.Camera, names: list[str] | None,
+def localize_with_map(setup: Setup, name: str, camera: pycolmap.Camera, names: list[str] | None,
                       structure_ret: dict | None, log: dict[str, Any], timings: dict[str, float],
                       start: float) -> tuple[pycolmap.Rigid3d | None, dict]:
     """The map's stages for one query, from the structure-based pose (if any) and the retrieved images (if any)."""
-    localizer = session.localizer
+    localizer = setup.localizer
     coarse: list[dict[str, Any]] = []
     if structure_ret is not None:
         coarse.append({"cam_from_world": structure_ret["cam_from_world"], "source": "features"})
     why = None
     if names is not None:
-        from_pairs, why = coarse_from_pairs(session, names, localizer.conf.topk)
+        from_pairs, why = coarse_from_pairs(setup, names, localizer.conf.topk)
         coarse += from_pairs
     ours: dict[str, Any] = {"structure": None if structure_ret is None else {
         "cam_from_world": structure_ret["cam_from_world"], "num_inliers": int(structure_ret["num_inliers"])}}
@@ -193,7 +204,7 @@ def localize_with_map(session: Session, name: str, camera: pycolmap.Camera, name
         return fallback(why)
     loaded = time.perf_counter()
     try:
-        image, camera = load_image(session.image_dir / name, camera)
+        image, camera = load_image(setup.image_dir / name, camera)
     except InputError as e:  # nothing to localize: no pose rather than a guess
         timings["total"] = time.perf_counter() - start
         return None, {**log, **ours, "submaps": [], "candidates": coarse, "chosen": None, "success": False,
@@ -201,7 +212,7 @@ def localize_with_map(session: Session, name: str, camera: pycolmap.Camera, name
     timings["load"] = time.perf_counter() - loaded
     try:
         out = localizer.localize(image, camera, coarse or None, None if structure_ret is None else
-                                 StructurePose.from_log(structure_ret, log, session.structure.reconstruction))
+                                 StructurePose.from_log(structure_ret, log, setup.structure.reconstruction))
     except InputError as e:
         return fallback(str(e))
     except Exception as e:  # noqa: BLE001 - one query's unexpected failure must not end the batch
@@ -211,14 +222,14 @@ def localize_with_map(session: Session, name: str, camera: pycolmap.Camera, name
     timings["total"] = time.perf_counter() - start
     pose, success = out["cam_from_world"], out["success"]
     ours["structure"] = None if structure_ret is None else {**ours["structure"], **out["structure"]}
-    if session.structure is None:
-        log = {**log, "db": log["db"] or db_of_candidates(session, out["candidates"])}
+    if setup.structure is None:
+        log = {**log, "db": log["db"] or db_of_candidates(setup, out["candidates"])}
     target = reported_log(log)
     if target is not None and ours["structure"] and ours["structure"]["accepted"]:
         target["PnP_ret"] = {**target["PnP_ret"], "success": True}  # hloc's own result stands
     elif target is not None:
         if len(target["points3D_ids"]):
-            mask = inliers_under(target, pose, camera, session.structure.reconstruction, session.ransac_thresh)
+            mask = inliers_under(target, pose, camera, setup.structure.reconstruction, setup.ransac_thresh)
         else:
             mask = np.asarray(out["inlier_mask"], dtype=bool)  # over the map's own 2D-3D matches
         target["PnP_ret"] = {"cam_from_world": pose, "num_inliers": int(mask.sum()), "inlier_mask": mask,
@@ -228,16 +239,16 @@ def localize_with_map(session: Session, name: str, camera: pycolmap.Camera, name
                   "retrieval": out["retrieval"], "timings": timings}
 
 
-def db_of_candidates(session: Session, candidates: list[dict[str, Any]]) -> list[int]:
+def db_of_candidates(setup: Setup, candidates: list[dict[str, Any]]) -> list[int]:
     """Reference image ids behind the map's candidates, in candidate order: a pairs file's image, or the mapping
     view nearest to a retrieved submap."""
     from .pairs_from_semantic_retrieval import views_by_proximity
 
-    ids, names = session.image_ids, []
+    ids, names = setup.image_ids, []
     for c in candidates:
         name = c["source"]
         if c["submap_id"] is not None:
-            retriever = session.localizer.retriever
+            retriever = setup.localizer.retriever
             submap = next(s for s in retriever.submaps if s.id == c["submap_id"])
             name = views_by_proximity(submap, retriever.views.views)[0]
         if name in ids and name not in names:
@@ -245,11 +256,11 @@ def db_of_candidates(session: Session, candidates: list[dict[str, Any]]) -> list
     return [ids[n] for n in names]
 
 
-def open_session(reference_sfm: str | Path | pycolmap.Reconstruction, retrieval: str | Path | None,
+def open_setup(reference_sfm: str | Path | pycolmap.Reconstruction, retrieval: str | Path | None,
                  features: str | Path | None, matches: str | Path | None, ransac_thresh: float,
                  covisibility_clustering: bool, config: dict | None, map_dir: str | Path | None,
                  images: str | Path | None, conf: LocalizerConf, photos_model: str | Path | None,
-                 photos_images: str | Path | None) -> Session:
+                 photos_images: str | Path | None) -> Setup:
     """Check the inputs of a batch and load what it localizes with (before any query is read)."""
     if (features is None) != (matches is None):
         raise InputError("features and matches go together: give both hloc files or neither")
@@ -281,7 +292,7 @@ def open_session(reference_sfm: str | Path | pycolmap.Reconstruction, retrieval:
             raise InputError("query image folder not found (pass images=)", image_dir)
         if pairs is None:
             localizer.retriever  # noqa: B018 - fail now, not at every query, when the map has no submaps
-    return Session(reference, localizer, structure, pairs, image_dir, ransac_thresh)
+    return Setup(reference, localizer, structure, pairs, image_dir, ransac_thresh)
 
 
 def main(
@@ -334,15 +345,15 @@ def main(
     query_list = unique_queries(parse_image_lists(queries, with_intrinsics=True))
     localizer_conf = make_conf(conf, refine=refine, topk=topk, photos=photos)
     with owned_by_this_run(results):
-        session = open_session(reference_sfm, retrieval, features, matches, ransac_thresh, covisibility_clustering,
+        setup = open_setup(reference_sfm, retrieval, features, matches, ransac_thresh, covisibility_clustering,
                                config, map, images, localizer_conf, photos_model, photos_images)
-        localizer = session.localizer
+        localizer = setup.localizer
         logs: dict[str, Any] = {
             "features": features, "matches": matches, "retrieval": retrieval, "loc": {},
             "reference_sfm": reference_sfm if isinstance(reference_sfm, (str, Path)) else None,
             "map": None if localizer is None else str(localizer.map_dir),
             "conf": None if localizer is None else dataclasses.asdict(localizer.conf)}
-        return run_batch(session, query_list, results, logs, resume, prepend_camera_name, save_every)
+        return run_batch(setup, query_list, results, logs, resume, prepend_camera_name, save_every)
 
 
 def unique_queries(query_list: list[tuple[str, pycolmap.Camera]]) -> list[tuple[str, pycolmap.Camera]]:
@@ -357,10 +368,10 @@ def unique_queries(query_list: list[tuple[str, pycolmap.Camera]]) -> list[tuple[
     return list(seen.items())
 
 
-def run_batch(session: Session, query_list: list[tuple[str, pycolmap.Camera]], results: Path, logs: dict[str, Any],
+def run_batch(setup: Setup, query_list: list[tuple[str, pycolmap.Camera]], results: Path, logs: dict[str, Any],
               resume: bool, prepend_camera_name: bool, save_every: float) -> dict[str, Any]:
     """Localize the queries not yet in ``results`` (with ``resume``), saving results and logs as they come."""
-    localizer = session.localizer
+    localizer = setup.localizer
     poses: dict[str, pycolmap.Rigid3d] = {}
     if resume and results.is_file():
         poses = parse_poses(results)
@@ -371,7 +382,7 @@ def run_batch(session: Session, query_list: list[tuple[str, pycolmap.Camera]], r
         logger.info(f"Resuming: {len(query_list) - len(todo)} of {len(query_list)} queries already localized")
     logger.info(f"Localizing {len(todo)} queries" + ("" if localizer is None else
                 f" with refine={localizer.conf.refine}, topk={localizer.conf.topk}")
-                + ("" if session.structure is None else " from hloc's features and matches"))
+                + ("" if setup.structure is None else " from hloc's features and matches"))
 
     def save() -> None:
         write_poses(results, poses, prepend_camera_name)
@@ -380,7 +391,7 @@ def run_batch(session: Session, query_list: list[tuple[str, pycolmap.Camera]], r
     last_save = time.perf_counter()
     try:
         for name, camera in tqdm(todo, desc="localize", unit="query"):
-            pose, entry = localize_query(session, name, camera)
+            pose, entry = localize_query(setup, name, camera)
             logs["loc"][name] = entry
             if not entry["success"]:
                 logger.warning(f"{name}: {entry['reason']}")

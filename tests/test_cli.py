@@ -25,7 +25,8 @@ def test_every_command_has_help(argv, capsys):
 
 def test_bad_input_is_one_line(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "sgloc_colmap.cli", "evaluate", "--gt", str(tmp_path), "--results", str(tmp_path / "r.txt")],
+        [sys.executable, "-m", "sgloc_colmap.cli", "evaluate", "--gt", str(tmp_path),
+         "--results", str(tmp_path / "r.txt")],
         capture_output=True, text=True,
     )
     assert result.returncode == 2

@@ -32,8 +32,10 @@ def gt_model(tmp_path):
     for i in range(1, 11):
         camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=64, height=48, params=[50, 32, 24], camera_id=i)
         model.add_camera_with_trivial_rig(camera)
-        pose = rigid_from_matrix(np.block([[Rotation.random(random_state=i).as_matrix(), rng.normal(size=(3, 1))], [np.zeros((1, 3)), 1]]))
-        model.add_image_with_trivial_frame(pycolmap.Image(name=f"seq-01/frame-{i:06d}.color.png", camera_id=i, image_id=i), pose)
+        pose = rigid_from_matrix(np.block([[Rotation.random(random_state=i).as_matrix(), rng.normal(size=(3, 1))],
+                                           [np.zeros((1, 3)), 1]]))
+        image = pycolmap.Image(name=f"seq-01/frame-{i:06d}.color.png", camera_id=i, image_id=i)
+        model.add_image_with_trivial_frame(image, pose)
     path = tmp_path / "gt"
     path.mkdir()
     model.write_text(path)
@@ -88,5 +90,6 @@ def test_unknown_image_in_results(gt_model, tmp_path):
     poses = {im.name: im.cam_from_world() for im in model.images.values()}
     poses["seq-09/unknown.png"] = poses["seq-01/frame-000001.color.png"]
     write_poses(tmp_path / "results.txt", poses, prepend_camera_name=True)
-    with pytest.raises(InputError, match=r"results.txt:11: image 'seq-09/unknown.png' is not in the ground-truth model"):
+    with pytest.raises(InputError,
+                       match=r"results.txt:11: image 'seq-09/unknown.png' is not in the ground-truth model"):
         evaluate(path, tmp_path / "results.txt")

@@ -14,14 +14,17 @@ from sgloc_colmap.errors import InputError
 from sgloc_colmap.features import (
     Features,
     MissingWeightsError,
+    api,
     clear_cache,
     confs,
     extract,
+    extractors,
     match,
     match_features,
+    matchers,
     resolve_conf,
+    weights,
 )
-from sgloc_colmap.features import api, extractors, matchers, weights
 from sgloc_colmap.features.extractors import AlikedExtractor, DiskExtractor
 from sgloc_colmap.features.matchers import LightGlueMatcher, lightglue_state_dict
 

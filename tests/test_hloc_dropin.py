@@ -174,3 +174,12 @@ def test_with_a_map_the_structure_pose_is_a_candidate(split, tmp_path):
     viz_3d.plot_camera_colmap(fig, ret["cam_from_world"], ret["camera"])
     with open(f"{results}_logs.pkl", "rb") as f:  # hloc's own reader
         assert pickle.load(f)["loc"].keys() == logs["loc"].keys()
+
+    # Aachen-style: covisibility clustering, bare names, the same map
+    clustered = tmp_path / "clustered.txt"
+    hloc_call(split, clustered, covisibility_clustering=True, map=map_dir, config=SEEDED)
+    assert set(parse_poses(clustered)) == set(split["gt"])
+    entry = read_logs(clustered)["loc"]["seq/0003.jpg"]
+    best = entry["log_clusters"][entry["best_cluster"]]
+    assert entry["structure"]["num_inliers"] == best["PnP_ret"]["num_inliers"] or not entry["structure"]["accepted"]
+    visualize_loc(clustered, split["images"], load_reconstruction(split["reference"].sfm), n=1, top_k_db=1)

@@ -42,7 +42,8 @@ def test_results_file_bytes_match_hloc(tmp_path):
     pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, 0.0, 0.0, 1.0])), np.array([1.0, 2.5, -3.0]))
     path = tmp_path / "results.txt"
     write_poses(path, {"seq-01/frame-000000.color.png": pose, "b.jpg": pose})
-    assert path.read_bytes() == b"frame-000000.color.png 1.0 0.0 0.0 0.0 1.0 2.5 -3.0\nb.jpg 1.0 0.0 0.0 0.0 1.0 2.5 -3.0\n"
+    assert path.read_bytes() == (b"frame-000000.color.png 1.0 0.0 0.0 0.0 1.0 2.5 -3.0\n"
+                                 b"b.jpg 1.0 0.0 0.0 0.0 1.0 2.5 -3.0\n")
     write_poses(path, {"seq-01/frame-000000.color.png": pose}, prepend_camera_name=True)
     assert path.read_text().startswith("seq-01/frame-000000.color.png 1.0 ")
 
@@ -69,7 +70,8 @@ def test_round_trips(tmp_path):
 
     cams = [
         ("a.jpg", pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[300.5, 301.25, 160, 120])),
-        ("b/c.jpg", pycolmap.Camera(model="OPENCV", width=100, height=80, params=[90, 91, 50, 40, 0.1, -0.01, 1e-4, 2e-4])),
+        ("b/c.jpg", pycolmap.Camera(model="OPENCV", width=100, height=80,
+                                    params=[90, 91, 50, 40, 0.1, -0.01, 1e-4, 2e-4])),
     ]
     write_image_list(tmp_path / "q.txt", cams)
     parsed = parse_image_list(tmp_path / "q.txt", with_intrinsics=True)
@@ -84,7 +86,8 @@ def test_round_trips(tmp_path):
     write_pairs(tmp_path / "p.txt", [("q1", "d1"), ("q1", "d2"), ("q2", "d1")])
     assert parse_retrieval(tmp_path / "p.txt") == {"q1": ["d1", "d2"], "q2": ["d1"]}
 
-    logs = {"retrieval": "pairs.txt", "loc": {"q1": {"PnP_ret": {"cam_from_world": poses["seq/img0.png"], "num_inliers": 3}}}}
+    logs = {"retrieval": "pairs.txt",
+            "loc": {"q1": {"PnP_ret": {"cam_from_world": poses["seq/img0.png"], "num_inliers": 3}}}}
     path = write_logs(tmp_path / "r.txt", logs)
     assert path.name == "r.txt_logs.pkl"
     loaded = read_logs(tmp_path / "r.txt")

@@ -15,13 +15,13 @@ import torch
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.evaluate import pose_errors
 from sgloc_colmap.io import matrix_from_rigid, rigid_from_matrix
-from sgloc_colmap.localization import localizer as localizer_module
 from sgloc_colmap.localization import Frame, Localizer, LocalizerConf, keep_mask, make_conf, refine_icomma, refine_pnp
+from sgloc_colmap.localization import localizer as localizer_module
 from sgloc_colmap.localization.geometry import apply_increment, lift, project
-from sgloc_colmap.threads import limit_threads
 from sgloc_colmap.localization.rendering import render_numpy
 from sgloc_colmap.mapping import SplatMap
 from sgloc_colmap.mapping.splat_map import write_map
+from sgloc_colmap.threads import limit_threads
 
 WIDTH, HEIGHT, FOCAL = 160, 120, 130.0
 NUM_VIEWS = 6

@@ -9,18 +9,16 @@ import subprocess
 from pathlib import Path
 
 import cv2
-
-import numpy as np
 import pytest
 
 import sgloc_colmap.localize_sfm as localize_sfm
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.evaluate import pose_errors
-from sgloc_colmap.io import matrix_from_rigid, parse_poses, read_logs, rigid_from_matrix, write_image, write_pairs
-from sgloc_colmap.threads import limit_threads
+from sgloc_colmap.io import parse_poses, read_logs, rigid_from_matrix, write_image, write_pairs
 from sgloc_colmap.mapping import SplatMap
+from sgloc_colmap.threads import limit_threads
 
-from .test_localization import HEIGHT, WIDTH, build_map, query, view_pose
+from .test_localization import HEIGHT, WIDTH, build_map, query
 
 QUERIES = {"seq-a/q0.png": 1.5, "seq-a/q1.png": 2.5, "seq-a/q2.png": 3.5}
 INTRINSICS = f"PINHOLE {WIDTH} {HEIGHT} 130.0 130.0 {WIDTH / 2} {HEIGHT / 2}"
@@ -131,7 +129,7 @@ def test_bad_queries_are_logged_and_the_batch_continues(scene, tmp_path):
 
 def test_outputs_are_checked_before_any_work(scene, tmp_path, monkeypatch):
     called = []
-    monkeypatch.setattr(localize_sfm, "open_session", lambda *a: called.append(a))
+    monkeypatch.setattr(localize_sfm, "open_setup", lambda *a: called.append(a))
     folder = tmp_path / "existing"
     folder.mkdir()
     with pytest.raises(InputError, match="names an existing folder"):

@@ -186,7 +186,8 @@ def test_sparse_depth_supervision_puts_the_surface_at_the_colmap_points(project,
         errors = []
         for view, points in observed_points(rec, trainer.train_views).items():
             v = next(v for v in trainer.train_views if v.name == view)
-            cam = points.double() @ torch.as_tensor(v.cam_from_world[:3, :3]).T + torch.as_tensor(v.cam_from_world[:3, 3])
+            rotation, translation = torch.as_tensor(v.cam_from_world[:3, :3]), torch.as_tensor(v.cam_from_world[:3, 3])
+            cam = points.double() @ rotation.T + translation
             uv = cam[:, :2] / cam[:, 2:] * torch.tensor([v.K()[0, 0], v.K()[1, 1]]) + v.K()[:2, 2]
             col = uv[:, 0].long().clamp(0, v.width - 1)
             row = uv[:, 1].long().clamp(0, v.height - 1)

@@ -89,7 +89,7 @@ def test_bad_pose_in_a_text_model_names_the_line(project, field, value):
         return " ".join(fields)
 
     edit_line(images_txt, "im1.png", poison)
-    with pytest.raises(InputError, match=rf"images.txt:\d+: image 2 .*(NaN or INF|must be numbers)"):
+    with pytest.raises(InputError, match=r"images.txt:\d+: image 2 .*(NaN or INF|must be numbers)"):
         load_reconstruction(project["txt"])
 
 

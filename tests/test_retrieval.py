@@ -16,10 +16,20 @@ import torch.nn.functional as F
 
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.io import parse_retrieval, write_image_list
-from sgloc_colmap.pairs_from_semantic_retrieval import add_arguments, main as pairs_main, run_from_args
+from sgloc_colmap.pairs_from_semantic_retrieval import add_arguments, run_from_args
+from sgloc_colmap.pairs_from_semantic_retrieval import main as pairs_main
 from sgloc_colmap.retrieval import (
-    DescriptorNetwork, Instances2D, PointCloudEncoder, SemanticRetriever, batch_2d, batch_3d, extract_instances,
-    make_encoder, make_retrieval_conf, symmetric_info_nce, train_retrieval,
+    DescriptorNetwork,
+    Instances2D,
+    PointCloudEncoder,
+    SemanticRetriever,
+    batch_2d,
+    batch_3d,
+    extract_instances,
+    make_encoder,
+    make_retrieval_conf,
+    symmetric_info_nce,
+    train_retrieval,
 )
 from sgloc_colmap.retrieval.batching import ATTRIBUTES_3D, attributes_2d
 from sgloc_colmap.retrieval.encoders import segment_means
@@ -45,7 +55,8 @@ def random_2d(rng: np.random.Generator, k: int) -> Instances2D:
 
 def random_submap(rng: np.random.Generator, k: int) -> Submap:
     instances = [SubmapInstance(i + 1, rng.normal(size=(int(rng.integers(3, 40)), 3)).astype(np.float32),
-                                rng.random((40, 3), np.float32)[:0], rng.random(3, np.float32), int(rng.integers(5, 500)),
+                                rng.random((40, 3), np.float32)[:0], rng.random(3, np.float32),
+                                int(rng.integers(5, 500)),
                                 rng.normal(size=3).astype(np.float32)) for i in range(k)]
     for inst in instances:
         inst.colors = rng.random((len(inst.points), 3)).astype(np.float32)
@@ -171,7 +182,8 @@ def test_extract_instances_attributes() -> None:
     assert len(instances) == 3  # background (1999 px) first, then the two squares; the single pixel is dropped
     np.testing.assert_allclose(instances.mean_color[1], [1, 0, 0], atol=1e-6)
     np.testing.assert_allclose(instances.mean_color[2], [0, 0, 1], atol=1e-6)
-    # Centroid of the red square: pixel centres x 0.5..19.5, y 10.5..19.5 -> (10, 15) -> ((10 - 30) / 50, (15 - 20) / 40).
+    # Centroid of the red square: pixel centres x 0.5..19.5, y 10.5..19.5 -> (10, 15)
+    # -> ((10 - 30) / 50, (15 - 20) / 40).
     np.testing.assert_allclose(instances.uv[1], [-0.4, -0.125], atol=1e-6)
     np.testing.assert_allclose(instances.size[1], [math.sqrt(200 / 2400), 20 / 60, 10 / 40], atol=1e-6)
     assert instances.features.shape == (3, 11) and instances.global_feature.shape == (11,)

@@ -21,8 +21,20 @@ from sgloc_colmap.io import rigid_from_matrix, write_image
 from sgloc_colmap.mapping.gaussians import rgb_to_sh
 from sgloc_colmap.mapping.splat_map import write_map
 from sgloc_colmap.submaps import (
-    SubmapConf, add_arguments, alike_membership, assign_to_cubes, assign_to_submaps, build_submaps, camera_extent,
-    cube_membership, heading_angles, load_submaps, make_submap_conf, run_from_args, sample_poses, sample_positions,
+    SubmapConf,
+    add_arguments,
+    alike_membership,
+    assign_to_cubes,
+    assign_to_submaps,
+    build_submaps,
+    camera_extent,
+    cube_membership,
+    heading_angles,
+    load_submaps,
+    make_submap_conf,
+    run_from_args,
+    sample_poses,
+    sample_positions,
     viewing_direction,
 )
 from sgloc_colmap.submaps.build import in_view

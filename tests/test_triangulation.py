@@ -12,7 +12,8 @@ from .conftest import shared_dataset
 @pytest.mark.slow
 def test_known_pose_triangulation_on_real_photos(tmp_path):
     herzjesu = shared_dataset("herzjesu_p8")
-    reconstruction = main(herzjesu / "gt", herzjesu / "images", tmp_path / "tri", conf="disk+lightglue", num_neighbors=4)
+    reconstruction = main(herzjesu / "gt", herzjesu / "images", tmp_path / "tri", conf="disk+lightglue",
+                          num_neighbors=4)
     assert reconstruction.num_points3D() > 2000
     assert reconstruction.compute_mean_reprojection_error() < 1.5
     assert reconstruction.compute_mean_track_length() > 2.5
@@ -21,7 +22,8 @@ def test_known_pose_triangulation_on_real_photos(tmp_path):
     gt = load_reconstruction(herzjesu / "gt")
     for image in registered_images(gt):  # poses stay fixed
         out = written.find_image_with_name(image.name)
-        np.testing.assert_allclose(matrix_from_rigid(out.cam_from_world()), matrix_from_rigid(image.cam_from_world()), atol=1e-9)
+        np.testing.assert_allclose(matrix_from_rigid(out.cam_from_world()), matrix_from_rigid(image.cam_from_world()),
+                                   atol=1e-9)
     # Points lie in front of the cameras that observe them.
     for point in list(written.points3D.values())[:200]:
         for element in point.track.elements:

@@ -25,7 +25,6 @@ from torch import nn
 
 from .weights import load_weights
 
-
 # Inside reuse_dense_passes(): the last dense DISK pass, keyed by its input's pixels (None outside)
 _last_dense: contextvars.ContextVar[dict | None] = contextvars.ContextVar("last_dense_disk_pass", default=None)
 

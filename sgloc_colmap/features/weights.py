@@ -10,8 +10,8 @@ Set the environment variable ``SGLOC_WEIGHTS_DIR`` to a directory holding the sa
 from __future__ import annotations
 
 import hashlib
-from importlib.util import find_spec
 import os
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 

@@ -135,7 +135,8 @@ def camera_from_fields(
         w, h = int(width), int(height)
         values = [float(p) for p in params]
     except ValueError:
-        raise InputError(f"width, height and camera parameters must be numbers, got {width} {height} {params}", path, line)
+        raise InputError(f"width, height and camera parameters must be numbers, got {width} {height} {params}", path,
+                         line)
     if w <= 0 or h <= 0:
         raise InputError(f"image size must be positive, got {w}x{h}", path, line)
     if not all(math.isfinite(v) for v in values):

@@ -1,6 +1,6 @@
 """Localizer configuration: one typed dataclass, named presets (hloc style ``confs``) and their resolution.
 
-Candidate filter (issue 6, item 1): each coarse candidate is rendered at ``filter_max_side`` and compared with the
+Candidate filter: each coarse candidate is rendered at ``filter_max_side`` and compared with the
 query by PSNR (dB, over all pixels, the query and the render in [0, 1]). SGLoc's threshold is in the units of its
 own renders, so the default here is relative: a candidate is kept when its PSNR is at least ``min_psnr`` *and*
 within ``psnr_margin`` dB of the best candidate's. The best candidate is always kept, so the filter never drops all

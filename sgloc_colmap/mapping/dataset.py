@@ -14,8 +14,7 @@ from torch import Tensor
 
 from .. import logger
 from ..errors import InputError
-from ..io import intrinsics_matrix, load_image, matrix_from_rigid, parse_image_list, registered_images, \
-    validate_project
+from ..io import intrinsics_matrix, load_image, matrix_from_rigid, parse_image_list, registered_images, validate_project
 
 
 @dataclass

@@ -21,8 +21,15 @@ from scipy.spatial import cKDTree
 
 from .. import logger
 from ..io import write_image
-from ..segmentation import (Observations, Points3D, Segmenter, associate_instances, colorize_labels,
-                            observations_from_depth, track_observations)
+from ..segmentation import (
+    Observations,
+    Points3D,
+    Segmenter,
+    associate_instances,
+    colorize_labels,
+    observations_from_depth,
+    track_observations,
+)
 from .dataset import View
 
 

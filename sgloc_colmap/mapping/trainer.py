@@ -92,7 +92,7 @@ class Trainer:
         self.classifier_optimizer: torch.optim.Optimizer | None = None
         self.masks: dict[str, torch.Tensor] | None = None
         self.iteration = 0  # completed iterations
-        self.elapsed = 0.0  # training seconds, all sessions together
+        self.elapsed = 0.0  # training seconds, over every run of this map (resumed ones included)
         self.running = {"loss": math.nan, "psnr": math.nan}
         self.densify_totals = {"cloned": 0, "split": 0, "pruned": 0}
 

@@ -84,7 +84,8 @@ def validate_inputs(
         _check_tensor("colors", colors, "[N, D] or [C, N, D]")
         ok = (colors.dim() == 2 and colors.shape[0] == n) or (colors.dim() == 3 and colors.shape[:2] == (c, n))
         if not ok or colors.shape[-1] < 1:
-            raise InputError(f"colors must have shape [N, D] or [C, N, D] with N={n}, C={c}, D>=1, got {_shape(colors)}")
+            raise InputError(
+                f"colors must have shape [N, D] or [C, N, D] with N={n}, C={c}, D>=1, got {_shape(colors)}")
     else:
         if not isinstance(sh_degree, int) or not 0 <= sh_degree <= MAX_SH_DEGREE:
             raise InputError(f"sh_degree must be an int in 0..{MAX_SH_DEGREE} or None, got {sh_degree!r}")

@@ -22,8 +22,16 @@ from .. import logger
 from ..errors import InputError
 from ..segmentation import Segmenter, make_segmenter, resolve_segmenter_conf
 from ..submaps import (
-    MapView, MapViews, Submap, alike_membership, assign_to_cubes, assign_to_submaps, cube_membership, load_submaps,
-    read_submaps_info, viewing_direction,
+    MapView,
+    MapViews,
+    Submap,
+    alike_membership,
+    assign_to_cubes,
+    assign_to_submaps,
+    cube_membership,
+    load_submaps,
+    read_submaps_info,
+    viewing_direction,
 )
 from ..threads import limit_threads
 from .batching import ATTRIBUTES_3D, POINT_ATTRIBUTES, Augmentation, attributes_2d, batch_2d, batch_3d

@@ -402,6 +402,6 @@ def associate_instances(
             "centroid": xyz[mine].mean(0).tolist(), "bbox_min": xyz[mine].min(0).tolist(),
             "bbox_max": xyz[mine].max(0).tolist(),
         })
-    logger.info(f"Associated {sum(int(l.max(initial=-1)) + 1 for l in labels.values())} segments of "
+    logger.info(f"Associated {sum(int(ids.max(initial=-1)) + 1 for ids in labels.values())} segments of "
                 f"{len(labels)} views through {len(used)} 3D points into {num} instances.")
     return instance_maps, table_out

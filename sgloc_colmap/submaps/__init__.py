@@ -8,8 +8,16 @@ the mapping views (poses, cameras, pixels) of a map directory.
 from .build import add_arguments, build_submaps, main, run_from_args
 from .config import SubmapConf, make_submap_conf
 from .sampling import (
-    alike_membership, assign_to_cubes, assign_to_submaps, camera_centre, camera_extent, cube_membership,
-    heading_angles, sample_poses, sample_positions, viewing_direction,
+    alike_membership,
+    assign_to_cubes,
+    assign_to_submaps,
+    camera_centre,
+    camera_extent,
+    cube_membership,
+    heading_angles,
+    sample_poses,
+    sample_positions,
+    viewing_direction,
 )
 from .storage import FORMAT_VERSION, load_submaps, read_submaps_info, write_submaps
 from .submap import Submap, SubmapInstance

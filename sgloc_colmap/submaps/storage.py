@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import atomic_write, matrix_from_rigid, qvec_tvec_from_rigid, rigid_from_qvec_tvec, rigid_from_matrix
+from ..io import atomic_write, matrix_from_rigid, qvec_tvec_from_rigid, rigid_from_matrix, rigid_from_qvec_tvec
 from .submap import Submap, SubmapInstance
 
 FORMAT_VERSION = 1
