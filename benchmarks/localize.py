@@ -200,7 +200,8 @@ def run_hloc(prepared: Prepared, work: Path, queries: Path, list_test: Path, mod
         stages["total"] = sum(stages.values())
         return {"metrics": steps.evaluate(prepared.gt, results, list_test), "stages": stages, "build": build}
 
-    for tag, pairs, extra in (("exhaustive", exhaustive, {}), ("semantic 10", semantic, {"retrieval": retrieval_s})):
+    retrieval = {"retrieval": retrieval_s * len(names)}  # seconds in all, as the other stages
+    for tag, pairs, extra in (("exhaustive", exhaustive, {}), ("semantic 10", semantic, retrieval)):
         results = work / "hloc" / f"results_hloc_{tag.replace(' ', '')}_{queries.stem}.txt"
         features, matches, seconds = hloc_reference.localize(reference, queries, pairs, results,
                                                              prepend_camera_name=prepend, config=seeded)

@@ -9,9 +9,9 @@ prepend_camera_name=False, config=None, *, map=None, ...)`` takes hloc's argumen
   the folder the map was built from, which is where hloc's features were extracted) and refined against renders of
   the map; the structure-based pose from ``features`` / ``matches``, when given, is one more coarse candidate besides
   the retrieved images' poses (``retrieval``) or the map's semantic retrieval; the localizer refines them and
-  chooses, and the structure-based pose stands where it agrees with the map's refined pose (the photo finish's bound;
-  the photo finish is then skipped) or where the map refines none; elsewhere the map's pose, with the photo finish
-  when ``photos``, replaces it.
+  chooses, and the structure-based pose stands where it agrees with the map's refined pose (the photo finish's bound)
+  or where the map refines none; elsewhere the map's pose replaces it. With ``photos``, the photo finish follows,
+  with the structure's 2D-3D matches pooled with the photos' where it stood.
 Files: hloc's results file (``name qw qx qy qz tx ty tz``, cam_from_world; bare file names unless
 ``prepend_camera_name``) and ``<results>_logs.pkl`` ``{"features", "matches", "retrieval", "loc", "reference_sfm",
 "map", "conf"}``. ``loc[query]`` has hloc's keys with hloc's meanings: ``db`` (reference image ids), ``PnP_ret``
@@ -22,7 +22,7 @@ the features / matches (empty without them); a pose chosen by the map gets its i
 within ``ransac_thresh``. Ours, under keys of their own: ``success``, ``reason``, ``timings`` (seconds per stage),
 and with a map ``submaps`` (retrieved submap ids), ``candidates``, ``chosen``, ``retrieval`` (method and reason),
 ``structure`` (the structure-based pose, its inliers, and whether it stood against the map's refined pose:
-``accepted``, ``reason``, ``change``).
+``accepted``, ``reason``, ``change``; the photo finish may refine it further).
 
 Batch behaviour: the results file and its folder are checked before any work, and one run at a time writes it
 (``<results>.lock`` holds its process id). A query whose image is missing or decodes with errors, or whose
@@ -225,7 +225,8 @@ def localize_with_map(setup: Setup, name: str, camera: pycolmap.Camera, names: l
     if setup.structure is None:
         log = {**log, "db": log["db"] or db_of_candidates(setup, out["candidates"])}
     target = reported_log(log)
-    if target is not None and ours["structure"] and ours["structure"]["accepted"]:
+    stands = structure_ret is not None and np.allclose(pose.matrix(), structure_ret["cam_from_world"].matrix())
+    if target is not None and stands:
         target["PnP_ret"] = {**target["PnP_ret"], "success": True}  # hloc's own result stands
     elif target is not None:
         if len(target["points3D_ids"]):

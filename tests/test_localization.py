@@ -449,3 +449,46 @@ def test_photo_finish_without_photos_keeps_the_render_based_pose(room_map, splat
     assert "does not record its source" in chosen["photos"]["reason"]
     plain = Localizer(room_map).localize(image, camera(), coarse=coarse)
     assert np.allclose(matrix_from_rigid(out["cam_from_world"]), matrix_from_rigid(plain["cam_from_world"]))
+
+
+def structure_pose(model_dir: Path, cam_from_world: np.ndarray, noise_px: float, seed: int = 0):
+    """A structure-based pose at ``cam_from_world`` with its 2D-3D matches: the model's points it sees, projected
+    with ``noise_px`` of pixel noise (as hloc's matches would be)."""
+    from sgloc_colmap.localization.structure import StructurePose
+
+    xyz = np.array([p.xyz for p in pycolmap.Reconstruction(str(model_dir)).points3D.values()])
+    in_camera = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    uv = np.asarray(camera().img_from_cam(in_camera[in_camera[:, 2] > 0.1]), dtype=np.float64)
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < WIDTH) & (uv[:, 1] > 0) & (uv[:, 1] < HEIGHT)
+    uv = uv[inside] + np.random.default_rng(seed).normal(0, noise_px, (inside.sum(), 2))
+    return StructurePose(rigid_from_matrix(cam_from_world), len(uv), uv, xyz[in_camera[:, 2] > 0.1][inside])
+
+
+def test_a_structure_pose_stands_where_the_map_agrees_and_joins_the_photo_finish(room_map, splat_map, tmp_path):
+    model_dir, images = photo_model(splat_map, tmp_path)
+    image, gt = query(splat_map, 2.5)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
+    close = structure_pose(model_dir, perturb(gt, 0.004, 0.1, seed=3), 0.3)
+    localizer = Localizer(room_map, "pnp")
+    out = localizer.localize(image, camera(), coarse=[{"cam_from_world": close.cam_from_world, "source": "features"},
+                                                      *coarse], structure=close)
+    assert out["structure"]["accepted"] and out["candidates"][out["chosen"]]["source"] == "features"
+    assert np.allclose(matrix_from_rigid(out["cam_from_world"]), matrix_from_rigid(close.cam_from_world))
+    assert out["num_inliers"] == close.num_inliers
+
+    # a wrong structure pose (another place) is checked by the map's refined pose and replaced by it
+    wrong = structure_pose(model_dir, perturb(gt, 0.8, 30.0, seed=4), 0.3)
+    out = localizer.localize(image, camera(), coarse=coarse, structure=wrong)
+    assert not out["structure"]["accepted"] and "away from the map's pose" in out["structure"]["reason"]
+    assert errors(matrix_from_rigid(out["cam_from_world"]), gt)[0] < 0.02
+
+    # with the photo finish, the structure's matches join the photos' in one PnP
+    photos = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0},
+                       source_model=model_dir, source_images=images)
+    alone = photos.localize(image, camera(), coarse=coarse)
+    pooled = photos.localize(image, camera(), coarse=coarse, structure=close)
+    points_alone = alone["candidates"][alone["chosen"]]["photos"]["num_points"]
+    finish = pooled["candidates"][pooled["chosen"]]["photos"]
+    assert finish["accepted"] and finish["num_points"] == points_alone + len(close.points2D)
+    t, r = errors(matrix_from_rigid(pooled["cam_from_world"]), gt)
+    assert t < 0.02 and r < 0.44

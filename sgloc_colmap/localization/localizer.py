@@ -163,11 +163,11 @@ class Localizer:
         candidate["final_score"] = float(candidate["match_inliers"]) if conf.refine == "pnp" else refined_psnr
 
     def finish(self, frame: Frame, candidate: dict[str, Any], refined: bool,
-               coarse_poses: Sequence[np.ndarray] = ()) -> bool:
+               coarse_poses: Sequence[np.ndarray] = (), structure: StructurePose | None = None) -> bool:
         """The photo finish (:mod:`.photos`) of a candidate from its refined pose, or from its coarse pose when
-        ``refined`` is False, with the photos nearest to it and to ``coarse_poses`` [4, 4] (all candidates'); sets
-        ``photos`` (its log) and, when the new pose is accepted, ``refined``, ``num_inliers`` and ``inlier_mask``,
-        in place. Returns whether it was accepted."""
+        ``refined`` is False, with the photos nearest to it and to ``coarse_poses`` [4, 4] (all candidates'), and
+        ``structure``'s 2D-3D matches pooled with the photos'; sets ``photos`` (its log) and, when the new pose is
+        accepted, ``refined``, ``num_inliers`` and ``inlier_mask``, in place. Returns whether it was accepted."""
         photos = self.reference_photos
         if isinstance(photos, str):
             candidate["photos"] = {"accepted": False, "reason": photos}
@@ -177,7 +177,8 @@ class Localizer:
         try:
             result = finish_with_photos(photos, frame.raw, pose, conf, conf.min_inliers if refined else
                                         conf.accept_inliers, conf.photo_max_change if refined else None,
-                                        coarse_poses)
+                                        coarse_poses, None if structure is None else
+                                        (structure.points2D, structure.points3D))
         except InputError as e:  # an unreadable photo: the pose stays as it is
             candidate["photos"] = {"accepted": False, "reason": str(e)}
             return False
@@ -221,9 +222,9 @@ class Localizer:
             coarse: candidate poses (pycolmap.Rigid3d cam_from_world, or dicts with "cam_from_world" and optional
                 "score", "submap_id", "source"), best first; None: the map's semantic retrieval (top ``topk``).
             structure: a structure-based pose (hloc's, from its feature and match files; usually also one of
-                ``coarse``): where :meth:`check_structure` accepts it against the map's refined pose, it is the
-                result and the photo finish is skipped (the photos would re-estimate it from the same kind of
-                matches); where the map refines no candidate, it is the result when it has enough inliers.
+                ``coarse``, source "features"): where :meth:`check_structure` accepts it against the map's refined
+                pose, or the map refines no candidate and it has enough inliers, it replaces the chosen pose, and
+                the photo finish pools its 2D-3D matches with the photos'.
         Returns:
             dict with "cam_from_world" (pycolmap.Rigid3d), "num_inliers" (int), "inlier_mask" (bool [M] over the
             chosen candidate's 2D-3D matches), "candidates" (list of dicts, see :func:`_candidate`), "chosen"
@@ -257,33 +258,33 @@ class Localizer:
         timings["refine"] = time.perf_counter() - start - timings["retrieval"] - timings["filter"]
         best = candidates[chosen]
         success = best["refined"] is not None
-        pose = best["refined"] if success else best["cam_from_world"]
-        num_inliers, inlier_mask = (int(best["num_inliers"]), best["inlier_mask"]) if success else (0, None)
         checked = None
         if structure is not None:
             checked = self.check_structure(best["refined"] if success else None, structure)
-            if checked["accepted"]:
-                pose, num_inliers, inlier_mask, success = structure.cam_from_world, structure.num_inliers, None, True
-        if self.conf.photos and self.conf.refine != "none" and not (checked and checked["accepted"]):
+            if checked["accepted"]:  # it stands for its candidate (the first, "features"), the map's pose checked it
+                chosen = next((i for i, c in enumerate(candidates) if c["source"] == "features"), chosen)
+                best, success = candidates[chosen], True
+                best.update(refined=as_rigid(structure.cam_from_world), num_inliers=structure.num_inliers,
+                            inlier_mask=np.zeros(0, dtype=bool), reason=None)
+        if self.conf.photos and self.conf.refine != "none":
             finish_start = time.perf_counter()
             coarse_poses = [matrix_from_rigid(c["cam_from_world"]) for c in candidates]  # in retrieval order
-            if success:
-                self.finish(frame, best, True, coarse_poses)
+            if success:  # the structure's own 2D-3D matches join the photos' where it stood
+                self.finish(frame, best, True, coarse_poses, structure if checked and checked["accepted"] else None)
             else:  # as hloc: the photos nearest to the best coarse poses
                 for i in order[: self.conf.photo_fallbacks]:
                     if self.finish(frame, candidates[i], False, coarse_poses):
                         chosen, best, success = i, candidates[i], True
                         break
-            if best["refined"] is not None:
-                pose, num_inliers, inlier_mask = best["refined"], int(best["num_inliers"]), best["inlier_mask"]
             timings["photos"] = time.perf_counter() - finish_start
         reason = None if success else f"no candidate could be refined, coarse pose kept ({best['reason']})"
         if not success:
             logger.debug(f"localize: {reason}")
         timings["total"] = time.perf_counter() - start
         return {
-            "cam_from_world": pose, "num_inliers": num_inliers,
-            "inlier_mask": np.zeros(0, dtype=bool) if inlier_mask is None else inlier_mask,
+            "cam_from_world": best["refined"] if success else best["cam_from_world"],
+            "num_inliers": int(best["num_inliers"]) if success else 0,
+            "inlier_mask": best["inlier_mask"] if success else np.zeros(0, dtype=bool),
             "candidates": candidates, "chosen": chosen, "timings": timings, "success": success, "reason": reason,
             "retrieval": retrieval, "structure": checked,
         }

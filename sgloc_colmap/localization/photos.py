@@ -260,10 +260,11 @@ def photo_correspondences(photos: ReferencePhotos, query_features: Features, cho
 
 
 def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
-                       min_inliers: int, max_change: float | None,
-                       coarse_poses: Sequence[np.ndarray] = ()) -> PhotoResult:
+                       min_inliers: int, max_change: float | None, coarse_poses: Sequence[np.ndarray] = (),
+                       extra: tuple[np.ndarray, np.ndarray] | None = None) -> PhotoResult:
     """Re-estimate ``cam_from_world`` [4, 4] of the full-resolution ``query`` (any camera model) from the photos
-    nearest to it and to ``coarse_poses`` [4, 4] (see the module docstring); the pose is accepted with
+    nearest to it and to ``coarse_poses`` [4, 4] (see the module docstring), with ``extra`` 2D-3D matches
+    (points2D [M, 2] in the query's pixels, points3D [M, 3], e.g. hloc's) in the same PnP; the pose is accepted with
     ``min_inliers`` inliers and, unless ``max_change`` is None, at most that far from ``cam_from_world`` (radians +
     translation relative to the scene depth)."""
     result = PhotoResult()
@@ -276,6 +277,8 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
     query_features = query.features(conf.features)
     start = tick(result.timings, "extract", start)
     points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf)
+    if extra is not None:
+        points2D, points3D = np.concatenate([points2D, extra[0]]), np.concatenate([points3D, extra[1]])
     start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
     result.num_points = len(points2D)
     if len(points2D) < max(min_inliers, 4):

@@ -31,10 +31,12 @@ from ..io import read_keypoints, read_matches
 @dataclass
 class StructurePose:
     """A structure-based pose handed to the :class:`~.localizer.Localizer`: ``cam_from_world``, its PnP inliers and
-    the 3D points ``[M, 3]`` of its 2D-3D matches (they give the scene depth that scales a pose change)."""
+    its 2D-3D matches, ``points2D`` ``[M, 2]`` (the query's pixels as given, COLMAP convention) and ``points3D``
+    ``[M, 3]`` (the scene depth that scales a pose change; the photo finish pools them with its own)."""
 
     cam_from_world: pycolmap.Rigid3d
     num_inliers: int
+    points2D: np.ndarray
     points3D: np.ndarray
 
     @classmethod
@@ -43,7 +45,8 @@ class StructurePose:
         """From a PnP result and the log (the best cluster's with clustering) of :meth:`StructureLocalizer.localize`."""
         part = log["log_clusters"][log["best_cluster"]] if log.get("covisibility_clustering") else log
         xyz = np.array([reconstruction.points3D[p].xyz for p in part["points3D_ids"]]).reshape(-1, 3)
-        return cls(ret["cam_from_world"], int(ret["num_inliers"]), xyz)
+        keypoints = np.asarray(part["keypoints_query"], dtype=np.float64).reshape(-1, 2)
+        return cls(ret["cam_from_world"], int(ret["num_inliers"]), keypoints, xyz)
 
 
 def hloc_localize_sfm() -> ModuleType | None:
