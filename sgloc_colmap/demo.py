@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from . import logger
+from .io import check_writable
 
 MODES = ("none", "pnp", "icomma")
 LABELS = {"none": "coarse only", "pnp": "pnp", "icomma": "icomma"}
@@ -128,7 +129,7 @@ def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1
     from .retrieval import train_retrieval
     from .submaps import build_submaps
 
-    out_dir = Path(out_dir)
+    out_dir = check_writable(Path(out_dir) / "demo.json", "demo output folder").parent
     step = Steps()
     scene, converted, map_dir = out_dir / "scene", out_dir / "converted", out_dir / "map"
     step("generate the synthetic room", scene / "TestSplit.txt", synthetic_scene.main, scene, layout="7scenes",

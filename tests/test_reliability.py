@@ -14,7 +14,7 @@ import pycolmap
 import pytest
 
 from data_tools import colmap_project, triangulation
-from sgloc_colmap import evaluate, mapping
+from sgloc_colmap import demo, evaluate, mapping
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.io import load_reconstruction, write_image
 from sgloc_colmap.localization import make_conf as localizer_conf
@@ -138,6 +138,8 @@ def test_outputs_that_cannot_be_written_are_found_first(project, tmp_path):
         mapping.main(project["bin"], project["images"], blocker / "map", iterations=1)
     with pytest.raises(InputError, match="cannot write the triangulated model here"):
         triangulation.main(project["bin"], project["images"], blocker / "tri")
+    with pytest.raises(InputError, match="cannot write the demo output folder here"):
+        demo.main(blocker / "demo")
     results = tmp_path / "results.txt"
     results.write_text("im0.png 1 0 0 0 0 0 0\n")
     with pytest.raises(InputError, match="cannot write the metrics file here"):

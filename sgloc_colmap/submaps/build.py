@@ -23,10 +23,10 @@ import pycolmap
 
 from .. import logger
 from ..errors import InputError
-from ..io import intrinsics_matrix
+from ..io import check_writable, intrinsics_matrix
 from .config import SubmapConf, make_submap_conf
 from .sampling import camera_extent, cube_membership, sample_poses, viewing_direction
-from .storage import load_submaps, write_submaps
+from .storage import SUBMAPS_DIR, SUBMAPS_JSON, load_submaps, write_submaps
 from .submap import Submap, SubmapInstance
 from .views import MapView, MapViews
 
@@ -108,6 +108,7 @@ def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) ->
     start = time.perf_counter()
     map_dir, conf = Path(map_dir), make_submap_conf(conf)
     views = MapViews(map_dir).views
+    check_writable(map_dir / SUBMAPS_DIR / SUBMAPS_JSON, "submaps folder")
     centres = np.array([v.center for v in views])
     extent = camera_extent(centres)
     interval = conf.interval or extent / conf.interval_divisions
