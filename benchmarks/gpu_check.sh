@@ -22,4 +22,4 @@ t0=$(date +%s)
 timeout 150 python3 -c "from gsplat.cuda._backend import _C; assert _C is not None" 2>&1 | tail -3
 echo "gsplat CUDA build: $(( $(date +%s) - t0 )) s"
 timeout 40 python3 -m pytest tests/test_render.py -q -k gsplat -rs -p no:cacheprovider 2>&1 | tee "$OUT/pytest.txt" | tail -4
-timeout 50 python3 benchmarks/render.py --backends torch cuda --repeats 3 --budget 1 --no-jit 2>&1 | tee "$OUT/bench.md"
+timeout 50 python3 -m benchmarks.render --backends torch cuda --repeats 3 --budget 1 --no-jit 2>&1 | tee "$OUT/bench.md"

@@ -10,7 +10,7 @@ The mapping images' features are extracted again with the settings of the triang
 position: the model's ``points2D`` are exactly the triangulation's keypoints (COLMAP pixel convention), and the
 extractors are deterministic, so each keypoint finds its observation at distance ~0.
 
-    python benchmarks/hloc_baseline.py --reference-sfm TRIANGULATED --images DIR --queries LIST \
+    python -m benchmarks.hloc_baseline --reference-sfm TRIANGULATED --images DIR --queries LIST \
         --results FILE [--retrieval PAIRS] [--features disk+lightglue] [--max-side PX]
 """
 

@@ -34,7 +34,7 @@ hloc's RANSAC is seeded here too (``config``), so its rows reproduce.
 the refined pose and the 10 nearest to the coarse candidates (``photo_retrieved``), and the baseline's triangulated
 model as its 3D points (on the real datasets that is also the map's source model).
 
-    python benchmarks/localize.py [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
+    python -m benchmarks.localize [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
         [--iterations N] [--max-queries N] [--modes pnp pnp+photos none] [--hloc [PATH]] [--no-baseline]
 """
 
@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,16 +49,12 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks import hloc_baseline
+from recipes import colmap_project, hloc_reference, steps
+from sgloc_colmap import logger
+from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs
+
 ROOT = Path(__file__).resolve().parents[1]
-# Run as a script: recipes/ and this folder are not installed packages (and site-packages may hold another
-# "benchmarks" package), so both go on the path by location.
-sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
-
-import hloc_baseline  # noqa: E402
-
-from recipes import colmap_project, hloc_reference, steps  # noqa: E402
-from sgloc_colmap import logger  # noqa: E402
-from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs  # noqa: E402
 
 DATASETS_DIR = ROOT.parent / "shared" / "datasets"
 FEATURES = "disk+lightglue"

@@ -12,7 +12,7 @@ Scenes:
 
 Each map is built in a subprocess (``sgloc_colmap.mapping.main``), so peak memory is that run's own.
 
-    python benchmarks/mapping.py [--scenes demo castle] [--preset cpu] [--every 3] [--demo-iterations 1000]
+    python -m benchmarks.mapping [--scenes demo castle] [--preset cpu] [--every 3] [--demo-iterations 1000]
                                  [--iterations N] [--work-dir DIR]
 """
 

@@ -14,7 +14,7 @@ bootstrap 95% interval of median(finish) - median(baseline) over the queries and
 is closer. A seed spread well below the gap means the gap is the photos; an interval that holds 0 means the
 queries do not tell the two apart.
 
-    python benchmarks/photo_spread.py --work-dir DIR [--datasets 7scenes castle herzjesu demo] [--max-queries N]
+    python -m benchmarks.photo_spread --work-dir DIR [--datasets 7scenes castle herzjesu demo] [--max-queries N]
         [--seeds 10]
 """
 
@@ -22,30 +22,26 @@ from __future__ import annotations
 
 import argparse
 import pickle
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
-
-import hloc_baseline  # noqa: E402
-import localize  # noqa: E402
-
-from recipes import steps  # noqa: E402
-from sgloc_colmap import logger  # noqa: E402
-from sgloc_colmap.evaluate import pose_errors  # noqa: E402
-from sgloc_colmap.io import (  # noqa: E402
+from benchmarks import hloc_baseline, localize
+from recipes import steps
+from sgloc_colmap import logger
+from sgloc_colmap.evaluate import pose_errors
+from sgloc_colmap.io import (
     atomic_write,
     load_image,
     load_reconstruction,
     parse_image_list,
     read_logs,
 )
-from sgloc_colmap.localization import Frame, LocalizerConf, ReferencePhotos, make_conf, photo_correspondences  # noqa: E402
-from sgloc_colmap.localization.pnp import estimate_pose  # noqa: E402
+from sgloc_colmap.localization import Frame, LocalizerConf, ReferencePhotos, make_conf, photo_correspondences
+from sgloc_colmap.localization.pnp import estimate_pose
+
+ROOT = Path(__file__).resolve().parents[1]
 
 Matches = tuple[np.ndarray, np.ndarray]  # points2D [M, 2], points3D [M, 3]
 

@@ -8,10 +8,10 @@ for every input including ``viewmats``. Times are the best of ``--repeats`` runs
 after ``--budget`` seconds); peak memory is the rise of the process' peak RSS during one forward+backward.
 The numba JIT time is measured separately, in fresh subprocesses (cold and warm on-disk cache).
 
-    python benchmarks/render.py                  # N in 10k/50k/200k x 320x240/640x480 x D in 3/19
-    python benchmarks/render.py --quick          # 10k and 50k at 320x240, D=19
-    python benchmarks/render.py --n 50000 --res 320x240 --channels 19 --backends cpu
-    python benchmarks/render.py --quick --threads 1 --clock cpu   # core-seconds: robust on a loaded machine
+    python -m benchmarks.render                  # N in 10k/50k/200k x 320x240/640x480 x D in 3/19
+    python -m benchmarks.render --quick          # 10k and 50k at 320x240, D=19
+    python -m benchmarks.render --n 50000 --res 320x240 --channels 19 --backends cpu
+    python -m benchmarks.render --quick --threads 1 --clock cpu   # core-seconds: robust on a loaded machine
 """
 
 from __future__ import annotations

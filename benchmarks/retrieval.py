@@ -1,6 +1,6 @@
 """Semantic 2D-3D retrieval vs a global-descriptor baseline: recall of a correct submap on held-out frames.
 
-    python benchmarks/retrieval.py --work /tmp/retrieval_bench [--datasets demo redkitchen] [--iterations 600]
+    python -m benchmarks.retrieval --work /tmp/retrieval_bench [--datasets demo redkitchen] [--iterations 600]
 
 Per dataset, under WORK/<dataset>/ (each step is skipped when its output exists, so reruns reuse maps):
 - demo: the generated room (data_tools.synthetic_scene, 3 training sequences + 1 test sequence, 320x240),
@@ -144,7 +144,7 @@ def main(work: Path, datasets: list[str], iterations: int, retrain: bool, conf: 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--work", type=Path, default=Path("outputs/retrieval_bench"))
+    parser.add_argument("--work-dir", "--work", dest="work", type=Path, default=Path("outputs/retrieval_bench"))
     parser.add_argument("--datasets", nargs="+", choices=("demo", "redkitchen"), default=["demo", "redkitchen"])
     parser.add_argument("--iterations", type=int, default=600, help="mapping iterations (cpu preset)")
     parser.add_argument("--retrain", action="store_true", help="rebuild submaps and retrain even if trained")

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,14 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def load_baseline():
-    """benchmarks/hloc_baseline.py by path (benchmarks/ is a script folder, not a package), loaded once so that
-    its classes pickle."""
-    if "hloc_baseline" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("hloc_baseline", ROOT / "benchmarks" / "hloc_baseline.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["hloc_baseline"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["hloc_baseline"]
+    """The hloc-style baseline module of the benchmarks."""
+    from benchmarks import hloc_baseline
+
+    return hloc_baseline
 
 
 def parse(module, argv: list[str]) -> argparse.Namespace:
