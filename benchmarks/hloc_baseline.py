@@ -5,6 +5,12 @@ of mapping images (retrieved pairs, or all of them); each match to a keypoint th
 known-pose triangulated model gives a 2D-3D correspondence; pycolmap's LO-RANSAC P3P + refinement estimates the
 pose. A query whose PnP fails gets the pose of its first paired image, as hloc does.
 
+What it shares with the package and where it differs on purpose: the features, the matcher and the association of
+keypoints with the model's observations (``sgloc_colmap.localization.associate_points3D``) are the package's; its
+2D-3D pairs and PnP follow hloc's ``pose_from_cluster`` instead of the photo finish's (each (keypoint, 3D point) once
+in index order, over the paired images; pycolmap's default refinement options, where the package's PnP tightens the
+gradient tolerance for its sub-pixel render matches), so that it stays an hloc-style reference.
+
 The mapping images' features are extracted again with the settings of the triangulation
 (``data_tools.triangulation``: same conf, same ``max_side``) and tied to the model's 3D points by keypoint
 position: the model's ``points2D`` are exactly the triangulation's keypoints (COLMAP pixel convention), and the
