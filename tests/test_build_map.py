@@ -14,7 +14,7 @@ from sgloc_colmap.errors import InputError
 from sgloc_colmap.retrieval import SemanticRetriever
 from sgloc_colmap.submaps import load_submaps
 
-from .test_mapping_pipeline import FAST, gt_mask_builder, write_project
+from .scenes.project import FAST, gt_mask_builder, write_project
 
 SMALL_RETRIEVAL = {"epochs": 4, "min_steps": 20, "dim": 32, "hidden": 32, "num_points": 8}
 

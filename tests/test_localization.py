@@ -20,86 +20,9 @@ from sgloc_colmap.localization import localizer as localizer_module
 from sgloc_colmap.localization.geometry import apply_increment, lift, project
 from sgloc_colmap.localization.rendering import render_numpy
 from sgloc_colmap.mapping import SplatMap
-from sgloc_colmap.mapping.splat_map import write_map
 from sgloc_colmap.threads import limit_threads
 
-WIDTH, HEIGHT, FOCAL = 160, 120, 130.0
-NUM_VIEWS = 6
-
-
-def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """cam_from_world [4, 4] of a camera at ``centre`` looking at ``target`` (y down)."""
-    z = target - centre
-    z = z / np.linalg.norm(z)
-    x = np.cross([0.0, -1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    rot = np.stack([x, np.cross(z, x), z])
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = rot, -rot @ centre
-    return out
-
-
-def textured_room(rng: np.random.Generator, spacing: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
-    """Points [N, 3] and colours [N, 3] of a back wall, a left wall and a floor with blocky random textures."""
-    points, colours = [], []
-    u, v = np.meshgrid(np.arange(-2.0, 2.0, spacing), np.arange(-1.5, 1.5, spacing))
-    u, v = u.ravel(), v.ravel()
-    for plane in range(3):
-        if plane == 0:
-            xyz = np.stack([u, v, np.full_like(u, 3.0)], 1)  # back wall
-        elif plane == 1:
-            xyz = np.stack([np.full_like(u, -2.0), v, u * 0.75 + 1.5], 1)  # left wall
-        else:
-            xyz = np.stack([u, np.full_like(u, 1.5), v + 1.5], 1)  # floor
-        colour = np.zeros((len(u), 3))
-        for block, weight in ((0.36, 0.5), (0.12, 0.35), (0.05, 0.15)):
-            cells = np.floor(u / block).astype(int) * 7919 + np.floor(v / block).astype(int)
-            _, index = np.unique(cells, return_inverse=True)
-            colour += weight * rng.random((index.max() + 1, 3))[index]
-        points.append(xyz)
-        colours.append(colour)
-    return np.concatenate(points), np.clip(np.concatenate(colours), 0, 1)
-
-
-def view_pose(i: int) -> np.ndarray:
-    """Mapping view ``i`` (queries use fractional ``i``): a camera sweeping in front of the back wall."""
-    angle = -0.3 + 0.6 * i / (NUM_VIEWS - 1)
-    centre = np.array([0.2 + 0.8 * math.sin(angle), -0.2 + 0.1 * math.cos(2 * angle), 0.9 + 0.2 * math.cos(angle)])
-    return look_at(centre, np.array([-1.2, 0.7, 2.8]))  # towards the corner of the walls and the floor
-
-
-def camera(width: int = WIDTH, height: int = HEIGHT, camera_id: int = 1) -> pycolmap.Camera:
-    return pycolmap.Camera(model="PINHOLE", width=width, height=height,
-                           params=[FOCAL * width / WIDTH, FOCAL * height / HEIGHT, width / 2, height / 2],
-                           camera_id=camera_id)
-
-
-def build_map(map_dir: Path, seed: int = 0) -> Path:
-    """Write a complete map directory of the textured room (no submaps / retrieval), reference views 0..5."""
-    rng = np.random.default_rng(seed)
-    xyz, rgb = textured_room(rng)
-    n = len(xyz)
-    quats = torch.zeros(n, 4)
-    quats[:, 0] = 1.0
-    params = {
-        "means": torch.tensor(xyz, dtype=torch.float32),
-        "sh0": ((torch.tensor(rgb, dtype=torch.float32) - 0.5) / 0.28209479177387814)[:, None, :],
-        "shN": torch.zeros(n, 3, 3),  # degree 1 (the .ply reader needs f_rest fields)
-        "opacities": torch.full((n,), 4.0),
-        "scales": torch.full((n, 3), math.log(0.025)),
-        "quats": quats,
-        "identity": torch.zeros(n, 1),
-    }
-    reference = pycolmap.Reconstruction()
-    reference.add_camera_with_trivial_rig(camera())
-    for i in range(NUM_VIEWS):
-        image = pycolmap.Image(name=f"view_{i:02d}.png", keypoints=np.zeros((0, 2)), camera_id=1, image_id=i + 1)
-        reference.add_image_with_trivial_frame(image, rigid_from_matrix(view_pose(i)))
-    info = {"source": {"colmap": None, "images": None}, "images": {"train": [f"view_{i:02d}.png" for i in
-            range(NUM_VIEWS)], "heldout": []}}
-    write_map(map_dir, params, torch.zeros(n, dtype=torch.int64), torch.zeros(n), None,
-              torch.zeros(1, dtype=torch.int64), [], reference, info)
-    return map_dir
+from .scenes.room import FOCAL, HEIGHT, NUM_VIEWS, WIDTH, build_map, camera, query, view_pose
 
 
 def perturb(cam_from_world: np.ndarray, translation: float, degrees: float, seed: int = 0) -> np.ndarray:
@@ -129,11 +52,6 @@ def room_map(tmp_path_factory) -> Path:
 def splat_map(room_map) -> SplatMap:
     return SplatMap.load(room_map)
 
-
-def query(splat_map: SplatMap, i: float, cam: pycolmap.Camera | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(rendered query image HxWx3, its GT cam_from_world) at fractional view position ``i``."""
-    pose = view_pose(i)
-    return render_numpy(splat_map, pose, cam or camera())["rgb"], pose
 
 
 def errors(estimate: np.ndarray, gt: np.ndarray) -> tuple[float, float]:

@@ -38,7 +38,7 @@ from sgloc_colmap.retrieval.storage import RETRIEVAL_DIR
 from sgloc_colmap.retrieval.train import training_targets
 from sgloc_colmap.submaps import MapView, Submap, SubmapInstance, build_submaps, load_submaps
 
-from .test_submaps import FOCAL, HEIGHT, WIDTH, camera_pose, corridor, make_map, splat_image
+from .scenes.corridor import FOCAL, HEIGHT, WIDTH, camera_pose, corridor, make_map, splat_image
 
 DIM = 64
 

@@ -1,0 +1,1 @@
+"""Scene builders shared by the tests (each a small synthetic scene and what it writes)."""
