@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from data_tools import synthetic_scene as ss
+from data_tools.synthetic.spec import CLEARANCE
 from sgloc_colmap.errors import InputError
 
 W, H = 160, 120
@@ -225,7 +226,7 @@ def test_default_trajectories_are_smooth_clear_and_overlap() -> None:
         assert np.degrees(np.arccos(np.clip((z[1:] * z[:-1]).sum(1), -1, 1))).max() < 20
         lo, hi = spec.obstacles[None, :, 0], spec.obstacles[None, :, 1]
         gap = np.maximum(np.maximum(lo - c[:, None], c[:, None] - hi), 0)
-        assert np.linalg.norm(gap, axis=-1).min() >= ss.CLEARANCE
+        assert np.linalg.norm(gap, axis=-1).min() >= CLEARANCE
     train_c, train_z = np.concatenate(centres[:3]), np.concatenate(axes[:3])
     for c, z in zip(centres[3], axes[3]):  # every test view has a training view nearby, looking similarly
         close = (np.linalg.norm(train_c - c, axis=1) < 0.8) & (train_z @ z > np.cos(np.radians(35)))
