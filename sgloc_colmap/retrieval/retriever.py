@@ -28,7 +28,7 @@ from .batching import batch_2d
 from .config import RetrievalConf, make_retrieval_conf
 from .encoders import make_encoder, resolve_encoder_conf
 from .instances2d import Instances2D, extract_instances, prepare_image
-from .storage import GlobalIndex, read_model
+from .storage import GlobalIndex, RetrievalModel, read_model
 from .train import segmenter_conf
 
 METHODS = ("semantic", "global")
@@ -63,7 +63,7 @@ class Query(NamedTuple):
 class SemanticRetriever:
     """Retrieves submaps of one map directory; build it with :meth:`load`."""
 
-    def __init__(self, map_dir: Path, submaps: list[Submap], views: MapViews, model: tuple | None,
+    def __init__(self, map_dir: Path, submaps: list[Submap], views: MapViews, model: RetrievalModel | None,
                  conf: RetrievalConf | dict | None = None, unavailable: str | None = None):
         self.map_dir, self.submaps, self.views = map_dir, submaps, views
         self.unavailable = unavailable  # why there is no usable model (None when there is one)
@@ -74,7 +74,8 @@ class SemanticRetriever:
             self.encoder_conf = resolve_encoder_conf(conf.encoder)
             self.max_side = views.max_side
         else:
-            self.network, self.descriptors, self.empty, self._index, info = model
+            self.network, self.descriptors, self.empty, self._index, info = (
+                model.network, model.descriptors, model.empty, model.index, model.info)
             self.segmenter_conf, self.encoder_conf, self.max_side = info["segmenter"], info["encoder"], info["max_side"]
             conf = make_retrieval_conf(info["configuration"])
         self.conf, self.info = conf, info
@@ -97,7 +98,8 @@ class SemanticRetriever:
         model, unavailable = read_model(map_dir, device), None
         if model is None:
             unavailable = NO_MODEL
-        elif len(model[1]) != len(submaps) or not np.array_equal(model[2], [not s.instances for s in submaps]):
+        elif len(model.descriptors) != len(submaps) or not np.array_equal(model.empty,
+                                                                          [not s.instances for s in submaps]):
             model, unavailable = None, STALE_MODEL
         if unavailable:
             logger.warning(f"{map_dir}: {unavailable}")

@@ -51,10 +51,20 @@ def write_model(map_dir: str | Path, network: DescriptorNetwork, arguments: dict
     return folder
 
 
-def read_model(map_dir: str | Path, device: str | torch.device = "cpu"
-               ) -> tuple[DescriptorNetwork, np.ndarray, np.ndarray, GlobalIndex, dict[str, Any]] | None:
-    """(network, descriptors [S, D], empty [S], global index, info) of a trained model, or None when the map has
-    none (no ``retrieval.json``).
+@dataclass
+class RetrievalModel:
+    """A trained retrieval model as stored: the descriptor network, the submaps' descriptors [S, D] and which
+    submaps have no instances [S], the global index, and ``retrieval.json``'s contents."""
+
+    network: DescriptorNetwork
+    descriptors: np.ndarray
+    empty: np.ndarray
+    index: GlobalIndex
+    info: dict[str, Any]
+
+
+def read_model(map_dir: str | Path, device: str | torch.device = "cpu") -> RetrievalModel | None:
+    """The trained model of a map directory, or None when the map has none (no ``retrieval.json``).
 
     Raises:
         InputError: a model of another format version, or unreadable files.
@@ -78,4 +88,4 @@ def read_model(map_dir: str | Path, device: str | torch.device = "cpu"
             index = GlobalIndex(data["view_names"].tolist(), data["view_global"], data["membership"])
     except (OSError, RuntimeError, KeyError, ValueError, TypeError) as e:
         raise InputError(f"cannot read the retrieval model: {e} (retrain it)", folder) from None
-    return network.eval(), descriptors, empty, index, info
+    return RetrievalModel(network.eval(), descriptors, empty, index, info)
