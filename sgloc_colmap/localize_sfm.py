@@ -71,7 +71,7 @@ from .io import (
 )
 from .localization import REFINE_MODES, Localizer, LocalizerConf, confs, make_conf
 from .localization.structure import StructureLocalizer, StructurePose, inliers_under
-from .mapping.splat_map import MAP_JSON
+from .mapping.splat_map import MAP_JSON, REFERENCE, read_map_info
 
 
 def result_name(query: str, prepend_camera_name: bool) -> str:
@@ -258,42 +258,44 @@ def db_of_candidates(setup: Setup, candidates: list[dict[str, Any]]) -> list[int
 
 
 def open_setup(reference_sfm: str | Path | pycolmap.Reconstruction, retrieval: str | Path | None,
-                 features: str | Path | None, matches: str | Path | None, ransac_thresh: float,
-                 covisibility_clustering: bool, config: dict | None, map_dir: str | Path | None,
-                 images: str | Path | None, conf: LocalizerConf, photos_model: str | Path | None,
-                 photos_images: str | Path | None) -> Setup:
-    """Check the inputs of a batch and load what it localizes with (before any query is read)."""
+               features: str | Path | None, matches: str | Path | None, ransac_thresh: float,
+               covisibility_clustering: bool, config: dict | None, map_dir: str | Path | None,
+               images: str | Path | None, conf: LocalizerConf, photos_model: str | Path | None,
+               photos_images: str | Path | None) -> Setup:
+    """Check the inputs of a batch and load what it localizes with (before any query is read; the map, the
+    expensive part, last)."""
     if (features is None) != (matches is None):
         raise InputError("features and matches go together: give both hloc files or neither")
+    if features is not None and retrieval is None:
+        raise InputError("hloc's features and matches need the retrieval pairs file they were matched over")
     if map_dir is None and is_map_dir(reference_sfm):
         map_dir, reference_sfm = reference_sfm, None
-    if map_dir is None and (features is None or retrieval is None):
+    if map_dir is None and features is None:
         raise InputError(f"{reference_sfm} is not a map directory, so this is hloc's structure-based call: it needs "
                          "retrieval pairs, features and matches (or pass map=MAP_DIR)")
-    localizer = None
-    if map_dir is not None:
-        localizer = Localizer(map_dir, conf, source_model=photos_model, source_images=photos_images)
+    source = {} if map_dir is None else read_map_info(map_dir).get("source", {})
     if isinstance(reference_sfm, pycolmap.Reconstruction):
         reference = reference_sfm
     elif reference_sfm is not None:
         reference = load_reconstruction(reference_sfm)
     elif features is not None:  # the map's own COLMAP model, which hloc's triangulation kept the ids of
-        reference = load_reconstruction(photos_model or localizer.map.info.get("source", {}).get("colmap") or
-                                        localizer.map_dir / "reference")
+        reference = load_reconstruction(photos_model or source.get("colmap") or Path(map_dir) / REFERENCE)
     else:
-        reference = localizer.map.reference
+        reference = None  # the map's reference model, once loaded
     structure = None
     if features is not None:
         structure = StructureLocalizer(reference, features, matches, ransac_thresh, covisibility_clustering, config)
     pairs = parse_retrieval(retrieval) if retrieval is not None else None
-    image_dir = None
-    if localizer is not None:
-        image_dir = Path(images or localizer.map.info.get("source", {}).get("images", ""))
+    localizer, image_dir = None, None
+    if map_dir is not None:
+        image_dir = Path(images or source.get("images", ""))
         if not image_dir.is_dir():
             raise InputError("query image folder not found (pass images=)", image_dir)
+        localizer = Localizer(map_dir, conf, source_model=photos_model, source_images=photos_images)
         if pairs is None:
             localizer.retriever  # noqa: B018 - fail now, not at every query, when the map has no submaps
-    return Setup(reference, localizer, structure, pairs, image_dir, ransac_thresh)
+    return Setup(localizer.map.reference if reference is None else reference, localizer, structure, pairs,
+                 image_dir, ransac_thresh)
 
 
 def main(

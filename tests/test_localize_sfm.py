@@ -221,6 +221,9 @@ def test_clear_errors_for_bad_batch_input(scene, tmp_path):
     with pytest.raises(InputError, match="features and matches go together"):
         localize_sfm.main(scene["map"], scene["queries"], scene["pairs"], tmp_path / "f.h5", None, results,
                           images=scene["images"])
+    with pytest.raises(InputError, match="need the retrieval pairs file"):
+        localize_sfm.main(scene["map"], scene["queries"], None, tmp_path / "f.h5", tmp_path / "m.h5", results,
+                          images=scene["images"])
     with pytest.raises(InputError, match="f.h5: file not found"):
         localize_sfm.main(scene["map"], scene["queries"], scene["pairs"], tmp_path / "f.h5", tmp_path / "m.h5",
                           results, images=scene["images"])

@@ -12,6 +12,7 @@ from .colmap import (
 )
 from .hloc_files import (
     atomic_write,
+    check_hloc_entries,
     check_writable,
     format_camera,
     logs_path_for,
@@ -39,9 +40,9 @@ from .poses import (
 )
 
 __all__ = [
-    "as_rigid", "atomic_write", "camera_center", "camera_problem", "check_writable", "format_camera",
-    "intrinsics_matrix", "is_pinhole",
-    "load_image", "load_reconstruction", "logs_path_for", "matrix_from_rigid", "owned_by_this_run", "parse_image_list",
+    "as_rigid", "atomic_write", "camera_center", "camera_problem", "check_hloc_entries", "check_writable",
+    "format_camera", "intrinsics_matrix", "is_pinhole", "load_image", "load_reconstruction", "logs_path_for",
+    "matrix_from_rigid", "owned_by_this_run", "parse_image_list",
     "parse_image_lists", "parse_poses", "parse_retrieval", "pinhole_camera", "qvec_tvec_from_rigid",
     "read_image", "read_keypoints", "read_logs", "read_matches", "registered_images", "resize_image",
     "rigid_from_matrix", "rigid_from_qvec_tvec", "scaled_size", "undistort_image", "validate_project", "write_image",

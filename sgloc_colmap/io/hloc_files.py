@@ -302,21 +302,44 @@ def read_keypoints(path: str | Path, name: str) -> np.ndarray:
         return np.asarray(f[name]["keypoints"], dtype=np.float64)
 
 
+def _pair_key(f: h5py.File, name0: str, name1: str) -> tuple[str, bool] | None:
+    """(key, reversed) of a pair in an open hloc matches file, under either order and either of hloc's key layouts
+    (as hloc's ``find_pair``), or None."""
+    for a, b, separator in ((name0, name1, "/"), (name1, name0, "/"), (name0, name1, "_"), (name1, name0, "_")):
+        key = names_to_pair(a, b, separator)
+        if key in f:
+            return key, a != name0
+    return None
+
+
 def read_matches(path: str | Path, name0: str, name1: str) -> np.ndarray:
-    """Matches ``[M, 2]`` (keypoint index in ``name0``, in ``name1``) of a pair in an hloc matches file, found under
-    either order and either of hloc's key layouts, as hloc's ``get_matches``.
+    """Matches ``[M, 2]`` (keypoint index in ``name0``, in ``name1``) of a pair in an hloc matches file, as hloc's
+    ``get_matches``.
 
     Raises:
         InputError: no such file, or the pair is not in it.
     """
     with _open_h5(path) as f:
-        for a, b, separator in ((name0, name1, "/"), (name1, name0, "/"), (name0, name1, "_"), (name1, name0, "_")):
-            key = names_to_pair(a, b, separator)
-            if key in f:
-                matches0 = np.asarray(f[key]["matches0"])
-                break
-        else:
+        found = _pair_key(f, name0, name1)
+        if found is None:
             raise InputError(f"no matches for the pair {name0} {name1} (matched with another pairs file?)", path)
+        matches0 = np.asarray(f[found[0]]["matches0"])
     index = np.flatnonzero(matches0 != -1)
     matches = np.stack([index, matches0[index]], -1).astype(np.int64)
-    return matches if (a, b) == (name0, name1) else matches[:, ::-1]
+    return matches[:, ::-1] if found[1] else matches
+
+
+def check_hloc_entries(features: str | Path, matches: str | Path, query: str, db_names: list[str]) -> None:
+    """Check that a query's keypoints and its pairs with ``db_names`` are in hloc's files (keys only, no data read).
+
+    Raises:
+        InputError: naming the file and the missing image or pair.
+    """
+    with _open_h5(features) as f:
+        if query not in f or "keypoints" not in f[query]:
+            raise InputError(f"no keypoints for image {query}", features)
+    with _open_h5(matches) as f:
+        for name in db_names:
+            if _pair_key(f, query, name) is None:
+                raise InputError(f"no matches for the pair {query} {name} (matched with another pairs file?)",
+                                 matches)

@@ -25,7 +25,7 @@ import pycolmap
 
 from .. import logger
 from ..errors import InputError
-from ..io import read_keypoints, read_matches
+from ..io import check_hloc_entries, read_keypoints, read_matches
 
 
 @dataclass
@@ -131,6 +131,9 @@ class StructureLocalizer:
             InputError: the query or a pair is missing from the feature / match files.
         """
         db_ids = list(db_ids)
+        if self.hloc is not None:  # hloc's readers raise KeyError / ValueError: a message that names the file first
+            check_hloc_entries(self.features, self.matches, name,
+                               [self.reconstruction.images[i].name for i in db_ids])
         if not self.covisibility_clustering:
             ret, log = self._pose_from_cluster(name, camera, db_ids)
             return ret, {**log, "covisibility_clustering": False}
@@ -147,10 +150,6 @@ class StructureLocalizer:
     def _pose_from_cluster(self, name: str, camera: pycolmap.Camera, db_ids: list[int]) -> tuple[dict | None, dict]:
         if self.hloc is None:
             return self._own_pose_from_cluster(name, camera, db_ids)
-        # hloc's readers raise KeyError / ValueError: check with ours first, for a message that names the file
-        read_keypoints(self.features, name)
-        for image_id in db_ids:
-            read_matches(self.matches, name, self.reconstruction.images[image_id].name)
         return self.hloc.pose_from_cluster(self._hloc_localizer, name, camera, db_ids, self.features, self.matches)
 
     def _own_pose_from_cluster(self, name: str, camera: pycolmap.Camera,
