@@ -221,14 +221,18 @@ def run_baseline(prepared: Prepared, work: Path, queries: Path, list_test: Path,
 
 
 def map_build_seconds(map_dir: Path) -> float:
-    """Seconds that built a map: splat training and the retrieval model (map.json, retrieval.json)."""
+    """Seconds that built a map: splat training, the retrieval model, the submaps' renders and the photos'
+    features (map.json, retrieval.json, precomputed.json)."""
     import json
 
     info = json.loads((map_dir / "map.json").read_text())
-    retrieval = map_dir / "retrieval" / "retrieval.json"
+    retrieval, views = map_dir / steps.RETRIEVAL_DONE, map_dir / steps.VIEWS_DONE
     seconds = info.get("training", {}).get("train_seconds", float("nan"))
     if retrieval.is_file():
         seconds += json.loads(retrieval.read_text()).get("training", {}).get("total_seconds", 0.0)
+    for precomputed in (views, map_dir / steps.PHOTOS_DONE):
+        if precomputed.is_file():
+            seconds += json.loads(precomputed.read_text())["seconds"]
     return seconds
 
 

@@ -1,7 +1,8 @@
 """Pipeline steps shared by the recipes, each skipped when its output already exists (so a recipe resumes).
 
 Every step takes paths and returns the path of what it produced; the checks for "already done" look at the files
-each stage writes last (``map.json``, ``submaps/submaps.json``, ``retrieval/retrieval.json``, the results file
+each stage writes last (``map.json``, ``submaps/submaps.json``, ``retrieval/retrieval.json``,
+``cache/render_views/precomputed.json``, the results file
 with one line per query), so an interrupted step is redone, never mistaken for a finished one.
 """
 
@@ -17,10 +18,15 @@ import pycolmap
 
 from sgloc_colmap import logger
 from sgloc_colmap.io import load_reconstruction, parse_image_list, parse_poses, write_image_list
+from sgloc_colmap.localization.localizer import PHOTOS_CACHE
+from sgloc_colmap.localization.views import CACHE_DIR as VIEWS_CACHE
+from sgloc_colmap.localization.views import PRECOMPUTED
 
 MAP_JSON = "map.json"
 SUBMAPS_DONE = Path("submaps") / "submaps.json"
 RETRIEVAL_DONE = Path("retrieval") / "retrieval.json"
+VIEWS_DONE = VIEWS_CACHE / PRECOMPUTED
+PHOTOS_DONE = PHOTOS_CACHE / PRECOMPUTED  # where the map has photos to finish with
 REFINE_MODES = ("pnp", "icomma", "none")
 
 
@@ -43,9 +49,9 @@ def triangulate(model_dir: Path, image_dir: Path, out_dir: Path, conf: str = "di
 
 def build_map(model_dir: Path, image_dir: Path, map_dir: Path, preset: str = "cpu", iterations: int | None = None,
               max_side: int | None = None, every: int | None = None) -> Path:
-    """``sgloc map`` (splats, submaps, retrieval model) unless all three exist; an interrupted run resumes from
-    its checkpoint or after its last complete stage."""
-    if all((map_dir / done).is_file() for done in (MAP_JSON, SUBMAPS_DONE, RETRIEVAL_DONE)):
+    """``sgloc map`` (splats, submaps, retrieval model, submap renders) unless all exist; an interrupted run
+    resumes from its checkpoint or after its last complete stage."""
+    if all((map_dir / done).is_file() for done in (MAP_JSON, SUBMAPS_DONE, RETRIEVAL_DONE, VIEWS_DONE)):
         logger.info(f"[skip] map exists: {map_dir}")
         return map_dir
     from sgloc_colmap import build_map as sgloc_map

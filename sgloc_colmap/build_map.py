@@ -1,4 +1,6 @@
-"""``sgloc map``: the whole map of a COLMAP project, splats first, then submaps, then the retrieval model.
+"""``sgloc map``: the whole map of a COLMAP project, splats first, then submaps, then the retrieval model, then what
+the localizer matches with: the submaps' renders (:mod:`sgloc_colmap.localization.views`) and the mapping photos'
+features.
 
     sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|gpu] [--max-side PX]
               [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
@@ -18,6 +20,7 @@ from typing import Any
 from . import logger, mapping
 from .conf import add_conf_arguments, conf_from_args
 from .errors import InputError
+from .localization import Localizer
 from .mapping.config import PRESETS
 from .mapping.pipeline import default_preset
 from .mapping.splat_map import MAP_JSON, read_map_info
@@ -45,14 +48,17 @@ def main(
     train_retrieval_model: bool = True,
     **mapping_overrides: Any,
 ) -> dict[str, Any]:
-    """Build splats (:func:`sgloc_colmap.mapping.main`), submaps and the semantic retrieval model into ``out``.
+    """Build splats (:func:`sgloc_colmap.mapping.main`), submaps, the semantic retrieval model, the submaps'
+    renders and the mapping photos' features (:meth:`sgloc_colmap.localization.Localizer.precompute_views`,
+    ``precompute_photo_features``) into ``out``.
 
     Args:
         colmap ... overwrite: as :func:`sgloc_colmap.mapping.main` (``mapping_overrides`` too).
         submaps: :class:`sgloc_colmap.submaps.SubmapConf` fields; retrieval: ``RetrievalConf`` fields.
         train_retrieval_model: False stops after the submaps (retrieval then ranks by global features).
     Returns:
-        {"map": map.json contents, "num_submaps": int, "retrieval": retrieval.json contents or None}.
+        {"map": map.json contents, "num_submaps": int, "retrieval": retrieval.json contents or None,
+        "views", "photo_features": the records of what was precomputed for the localizer}.
     Raises:
         InputError: bad input (configurations are checked before any stage runs).
     """
@@ -75,7 +81,12 @@ def main(
             logger.info("the retrieval model exists: nothing left to do")
         else:
             retrieval_info = train_retrieval(out, retrieval_conf, images)
-    return {"map": info, "num_submaps": num_submaps, "retrieval": retrieval_info}
+    # what the localizer would otherwise make at its first queries: the submaps' renders for the mapping cameras,
+    # the mapping photos' features (those already on disk are kept)
+    localizer = Localizer(out)
+    views, photo_features = localizer.precompute_views(), localizer.precompute_photo_features()
+    return {"map": info, "num_submaps": num_submaps, "retrieval": retrieval_info, "views": views,
+            "photo_features": photo_features}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -39,6 +39,9 @@ def test_map_has_all_stages(built: tuple[Path, dict]) -> None:
     assert result["retrieval"]["num_submaps"] == len(submaps)
     retriever = SemanticRetriever.load(out)
     assert retriever.unavailable is None  # the model fits these submaps
+    # the submaps' renders for the mapping camera: a query taken with it finds its filter and first pnp round ready
+    assert result["views"]["views"] == 2 * len(submaps) and result["views"]["rendered"] == result["views"]["views"]
+    assert json.loads((out / "cache" / "render_views" / "precomputed.json").read_text()) == result["views"]
 
 
 def test_resume_skips_finished_stages(built: tuple[Path, dict], monkeypatch: pytest.MonkeyPatch) -> None:
@@ -50,6 +53,7 @@ def test_resume_skips_finished_stages(built: tuple[Path, dict], monkeypatch: pyt
     monkeypatch.setattr(build_map.mapping, "main", fail)
     result = build_map.main("unused", "unused", out, resume=True)
     assert result["num_submaps"] == len(load_submaps(out)) and result["retrieval"] is None
+    assert result["views"]["rendered"] == 0  # all on disk already
     assert json.loads((out / "map.json").read_text())["format_version"] == 1
 
 

@@ -158,6 +158,30 @@ def test_an_antialiased_map_is_localized_at_the_matchers_resolution(room_map, sp
     assert out.success and t < 0.01 and r < 0.3
 
 
+def test_coarse_renders_are_made_once_and_kept_on_disk(room_map, splat_map, tmp_path):
+    """The filter's and the first pnp round's renders of a coarse pose are kept: a second localizer on the same map
+    finds them on disk and localizes to the same pose; new splats make them again."""
+    map_dir = tmp_path / "map"
+    shutil.copytree(room_map, map_dir, ignore=shutil.ignore_patterns("cache"))
+    image, gt = query(splat_map, 3.5)
+    coarse = [rigid_from_matrix(perturb(gt, 0.1, 5.0, seed=4)), rigid_from_matrix(view_pose(0))]
+    first = Localizer(map_dir)
+    out = first.localize(image, camera(), coarse=coarse)
+    assert out.success and (first.views.hits, first.views.misses) == (0, 3)  # 2 filter renders, 1 first round
+    assert len(list((map_dir / "cache" / "render_views").glob("*.npz"))) == 3
+    again = Localizer(map_dir)
+    repeat = again.localize(image, camera(), coarse=coarse)
+    assert (again.views.hits, again.views.misses) == (3, 0)
+    assert np.array_equal(matrix_from_rigid(repeat.cam_from_world), matrix_from_rigid(out.cam_from_world))
+    assert [c.psnr for c in repeat.candidates] == [c.psnr for c in out.candidates]
+    uncached = Localizer(map_dir, {"render_disk_cache": False}).localize(image, camera(), coarse=coarse)
+    assert np.array_equal(matrix_from_rigid(uncached.cam_from_world), matrix_from_rigid(out.cam_from_world))
+    os.utime(map_dir / "splats.ply", ns=(0, 0))  # another splats file: the kept renders are stale
+    stale = Localizer(map_dir)
+    stale.localize(image, camera(), coarse=coarse)
+    assert (stale.views.hits, stale.views.misses) == (0, 3)
+
+
 def test_frame_keeps_the_query_as_given_beside_its_pinhole_copies():
     """Renders need pinhole pixels; the photo finish matches the query as given (``raw``), as the photos are."""
     rng = np.random.default_rng(0)
@@ -202,9 +226,9 @@ def test_dropped_candidates_are_refined_when_no_kept_one_is(room_map, splat_map,
     real = localizer_module.refine_pnp
     calls: list[np.ndarray] = []
 
-    def first_fails(splat, frame, pose, conf):
+    def first_fails(splat, frame, pose, conf, views=None):
         calls.append(pose)
-        out = real(splat, frame, pose, conf)
+        out = real(splat, frame, pose, conf, views)
         if len(calls) == 1:
             out.reason = "made to fail"
         return out
@@ -391,7 +415,8 @@ def test_photo_finish_can_match_only_the_photo_keypoints_with_3d_points(room_map
     out = {}
     for only in (False, True):
         localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0,
-                                         "photo_points_only": only}, source_model=model_dir, source_images=images)
+                                         "photo_points_only": only, "photo_matching": "matcher"},
+                              source_model=model_dir, source_images=images)
         out[only] = localizer.localize(image, camera(), coarse=coarse)
         assert out[only].success and out[only].best.photos["accepted"]
     all_keypoints, with_points = seen[:2], seen[2:]
@@ -399,6 +424,34 @@ def test_photo_finish_can_match_only_the_photo_keypoints_with_3d_points(room_map
     for only in (False, True):
         t, r = errors(matrix_from_rigid(out[only].cam_from_world), gt)
         assert t < 0.02 and r < 0.44
+
+
+@pytest.mark.parametrize("query_features", ["full", "working"])
+def test_guided_photo_finish_matches_without_the_matcher(room_map, splat_map, tmp_path, monkeypatch,
+                                                         query_features):
+    """photo_matching="guided": the photos' 3D points projected with the refined pose find their query keypoints
+    by descriptor within a window, no matcher call, and the pose is as good as the matcher's; with the working
+    frame's features (a query at twice the map's resolution) no second extraction either."""
+    from sgloc_colmap.localization import photos as photos_module
+
+    model_dir, images = photo_model(splat_map, tmp_path)
+    big = camera(2 * WIDTH, 2 * HEIGHT)
+    image, gt = query(splat_map, 2.5, big)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
+    localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0,
+                                     "photo_matching": "guided", "photo_query_features": query_features},
+                          source_model=model_dir, source_images=images)
+    monkeypatch.setattr(photos_module, "match_features", lambda *a, **k: pytest.fail("the matcher was called"))
+    extracted = []
+    real = localizer_module.Frame.features
+    monkeypatch.setattr(localizer_module.Frame, "features",
+                        lambda self, conf: extracted.append(self.size) or real(self, conf))
+    out = localizer.localize(image, big, coarse=coarse)
+    finish = out.best.photos
+    assert out.success and finish["accepted"] and finish["num_inliers"] >= localizer.conf.min_inliers, finish
+    t, r = errors(matrix_from_rigid(out.cam_from_world), gt)
+    assert t < 0.02 and r < 0.44
+    assert ((2 * WIDTH, 2 * HEIGHT) in extracted) == (query_features == "full")
 
 
 def test_photo_finish_without_photos_keeps_the_render_based_pose(room_map, splat_map):

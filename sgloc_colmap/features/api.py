@@ -50,6 +50,22 @@ class Features:
     def __len__(self) -> int:
         return len(self.keypoints)
 
+    def arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
+        """The features as named arrays (``np.savez``'s keyword arguments), each name after ``prefix``."""
+        arrays = {"keypoints": self.keypoints, "scores": self.scores, "descriptors": self.descriptors,
+                  "image_size": np.array(self.image_size), "extractor": np.array(self.extractor or ""),
+                  "scales": self.scales, "oris": self.oris}
+        return {prefix + k: v for k, v in arrays.items() if v is not None}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray], prefix: str = "") -> Features:
+        """The features of :meth:`arrays` (an ``np.load`` of them)."""
+        def get(name: str) -> np.ndarray | None:
+            return arrays[prefix + name] if prefix + name in arrays else None
+
+        return cls(get("keypoints"), get("scores"), get("descriptors"), tuple(get("image_size").tolist()),
+                   scales=get("scales"), oris=get("oris"), extractor=str(get("extractor")) or None)
+
     def subset(self, keep: np.ndarray) -> Features:
         """The features ``keep`` selects (a bool mask ``(N,)`` or indices), in their order."""
         return Features(self.keypoints[keep], self.scores[keep], self.descriptors[keep], self.image_size,

@@ -20,6 +20,8 @@ from ..features.conf import resolve_conf
 from ..retrieval.retriever import METHODS as RETRIEVAL_METHODS
 
 REFINE_MODES = ("pnp", "icomma", "none")
+PHOTO_MATCHING = ("matcher", "guided")
+PHOTO_QUERY_FEATURES = ("full", "working")
 
 
 @dataclass
@@ -92,8 +94,17 @@ class LocalizerConf:
     # translation relative to the median depth of its points)
     photo_points_only: bool = False  # match only the photo keypoints that carry a 3D point (fewer for the matcher
     # to attend over; its context of the other keypoints is lost)
+    photo_matching: str = "guided"  # "guided": the photos' 3D points projected with the refined pose, each taking
+    # the most similar query keypoint near it (no network); "matcher": the feature matcher with each photo
+    photo_guided_px: tuple[float, ...] = (24.0, 6.0)  # "guided": the window around each projected point (pixels
+    # of the query as given), one pass per window, each from the pose of the pass before
+    photo_guided_similarity: float = 0.5  # "guided": least cosine similarity of the descriptors
+    photo_query_features: str = "working"  # "working": the render rounds' (working resolution) mapped into the
+    # query's pixels, no second extraction; "full": extracted from the query as given
     photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones
     photo_disk_cache: bool = True  # keep the photos' features in MAP_DIR/cache/photo_features/ across runs
+    render_disk_cache: bool = True  # keep the coarse poses' renders (filter, first pnp round: render, features,
+    # lifted keypoints) in MAP_DIR/cache/render_views/ across runs (``sgloc map`` makes those of its cameras)
     # Execution
     device: str = "cpu"
     backend: str | None = None  # renderer backend (None: sgloc_colmap.render's automatic choice)
@@ -126,6 +137,11 @@ class LocalizerConf:
         if self.num_threads is not None and self.num_threads != "auto" and not (
                 isinstance(self.num_threads, int) and self.num_threads >= 1):
             raise InputError(f"num_threads must be an int >= 1, 'auto' or None, got {self.num_threads!r}")
+        if not self.photo_guided_px or min(self.photo_guided_px) <= 0:
+            raise InputError(f"photo_guided_px must be one or more windows > 0 px, got {self.photo_guided_px}")
+        if self.photo_matching not in PHOTO_MATCHING or self.photo_query_features not in PHOTO_QUERY_FEATURES:
+            raise InputError(f"photo_matching must be one of {PHOTO_MATCHING} and photo_query_features one of "
+                             f"{PHOTO_QUERY_FEATURES}, got {self.photo_matching!r}, {self.photo_query_features!r}")
         if self.retrieval_method not in RETRIEVAL_METHODS:
             raise InputError(f"retrieval_method must be one of {RETRIEVAL_METHODS}, got {self.retrieval_method!r}")
         check_nested("features", resolve_conf, self.features)

@@ -8,16 +8,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..mapping import SplatMap
 from .frame import Frame
-from .rendering import psnr, render_numpy
+from .rendering import psnr
+from .views import ViewCache
 
 
-def candidate_psnrs(splat_map: SplatMap, poses: list[np.ndarray], frame: Frame,
-                    backend: str | None = None) -> np.ndarray:
-    """[C] PSNR (dB) between ``frame`` and the map rendered into its camera at each pose [4, 4]."""
-    return np.array([psnr(render_numpy(splat_map, pose, frame.camera, backend)["rgb"], frame.image)
-                     for pose in poses], dtype=np.float64)
+def candidate_psnrs(views: ViewCache, poses: list[np.ndarray], frame: Frame) -> np.ndarray:
+    """[C] PSNR (dB) between ``frame`` and the map rendered into its camera at each pose [4, 4] (the renders
+    made once per pose and camera, :mod:`.views`)."""
+    return np.array([psnr(views.get(pose, frame.camera, matching=False).rgb, frame.image) for pose in poses],
+                    dtype=np.float64)
 
 
 def keep_mask(psnrs: np.ndarray, min_psnr: float, margin: float) -> np.ndarray:

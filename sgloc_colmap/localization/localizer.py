@@ -11,6 +11,7 @@ coarse pose, ``success=False`` and the reason, as hloc falls back to the top ret
 from __future__ import annotations
 
 import functools
+import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,7 +23,7 @@ import pycolmap
 from .. import logger
 from ..errors import InputError
 from ..features import resolve_conf, reuse_dense_passes
-from ..io import as_rigid, matrix_from_rigid, rigid_from_matrix
+from ..io import as_rigid, atomic_write, matrix_from_rigid, rigid_from_matrix
 from ..mapping import SplatMap
 from ..threads import FreeCores, limit_threads
 from .config import LocalizerConf, make_conf
@@ -35,6 +36,10 @@ from .pnp import refine_pnp
 from .records import Localization, PoseCandidate
 from .rendering import psnr, render_numpy
 from .structure import StructurePose
+from .views import CACHE_DIR as VIEWS_CACHE
+from .views import PRECOMPUTED, ViewCache
+
+PHOTOS_CACHE = Path("cache") / "photo_features"
 
 Coarse = Any  # a coarse pose: pycolmap.Rigid3d, [4, 4] array, {"cam_from_world", ...} or a retrieval.Candidate
 
@@ -63,6 +68,8 @@ class Localizer:
             raise InputError("the map's reference model has no cameras", self.map_dir / "reference")
         self.max_side = self.conf.max_side or self.default_max_side(max(sides))
         self._retriever = None
+        # the coarse poses' renders (filter, first pnp round), made once per pose and camera
+        self.views = ViewCache(self.map, self.conf, self.map_dir / VIEWS_CACHE if self.conf.render_disk_cache else None)
         self.free_cores = FreeCores() if self.conf.num_threads == "auto" else None
 
     def default_max_side(self, training_side: int) -> int | None:
@@ -87,7 +94,7 @@ class Localizer:
         """The mapping photos for the photo finish, or why there are none (loaded on first use)."""
         names = {im.name for im in self.map.reference.images.values()}
         try:
-            cache = self.map_dir / "cache" / "photo_features" if self.conf.photo_disk_cache else None
+            cache = self.map_dir / PHOTOS_CACHE if self.conf.photo_disk_cache else None
             return ReferencePhotos.from_source(self.map.info, names, *self.source, cache_dir=cache)
         except InputError as e:
             logger.warning(f"localize: no photo finish ({e})")
@@ -97,6 +104,51 @@ class Localizer:
     def reference_poses(self) -> dict[str, pycolmap.Rigid3d]:
         """cam_from_world of the mapping images of the map's reference model, by image name."""
         return {im.name: im.cam_from_world() for im in self.map.reference.images.values() if im.has_pose}
+
+    def precompute_views(self) -> dict[str, Any]:
+        """Make the filter's and the first pnp round's render (:mod:`.views`) of every submap's pose for the camera
+        of its mapping image in the source model (as a query taken with that camera sees it: undistorted, at the
+        working resolution), into the disk cache; ``MAP_DIR/cache/render_views/precomputed.json`` says how many and
+        how long. Returns that record (``{"views", "rendered", "seconds"}``)."""
+        from ..submaps import MapViews, load_submaps
+
+        start, before = time.perf_counter(), self.views.misses
+        cameras = MapViews(self.map_dir).source_cameras or {}
+        reference = {im.name: self.map.reference.cameras[im.camera_id] for im in self.map.reference.images.values()}
+        working: dict[str, tuple[pycolmap.Camera, pycolmap.Camera]] = {}
+        submaps = load_submaps(self.map_dir)
+        for submap in submaps:
+            camera = cameras.get(submap.image_name) or reference[submap.image_name]
+            key = str(camera)
+            if key not in working:  # the query's path: undistorted, at the working and the filter's resolution
+                frame = Frame.from_query(np.zeros((camera.height, camera.width, 3), np.float32), camera,
+                                         self.max_side)
+                working[key] = frame.camera, frame.scaled(self.conf.filter_max_side).camera
+            self.views.get(submap.cam_from_world, working[key][0])
+            self.views.get(submap.cam_from_world, working[key][1], matching=False)
+        record = {"views": 2 * len(submaps), "rendered": self.views.misses - before,
+                  "seconds": round(time.perf_counter() - start, 2)}
+        if self.views.cache_dir is not None:
+            atomic_write(self.views.cache_dir / PRECOMPUTED, json.dumps(record, indent=1))
+        logger.info(f"render views: {record['rendered']} of {record['views']} made in {record['seconds']:.0f} s")
+        return record
+
+    def precompute_photo_features(self) -> dict[str, Any]:
+        """Extract the features of every mapping photo for the photo finish into its disk cache
+        (``MAP_DIR/cache/photo_features/``), as hloc extracts its reference features once; ``precomputed.json``
+        there says how many and how long. Returns that record (``{"photos", "seconds"}``, or ``{"skipped": why}``
+        where the map has no photos to finish with)."""
+        photos = self.reference_photos
+        if isinstance(photos, str) or not self.conf.photo_disk_cache:
+            return {"skipped": photos if isinstance(photos, str) else "photo_disk_cache is off"}
+        start = time.perf_counter()
+        for image in photos.images:
+            photos.features(image, self.conf.features, self.conf.photo_association_px)
+        record = {"photos": len(photos.images), "seconds": round(time.perf_counter() - start, 2)}
+        if photos.cache_dir is not None:  # None: the cache could not be written
+            atomic_write(photos.cache_dir / PRECOMPUTED, json.dumps(record, indent=1))
+        logger.info(f"photo features: {record['photos']} photos ready in {record['seconds']:.0f} s")
+        return record
 
     # --- the stages -------------------------------------------------------------------------------------------
     def coarse_candidates(self, image: np.ndarray, camera: pycolmap.Camera) -> tuple[list[PoseCandidate], dict]:
@@ -112,7 +164,7 @@ class Localizer:
             return list(range(len(candidates)))
         small = frame.scaled(self.conf.filter_max_side)
         poses = [matrix_from_rigid(c.cam_from_world) for c in candidates]
-        psnrs = candidate_psnrs(self.map, poses, small, self.conf.backend)
+        psnrs = candidate_psnrs(self.views, poses, small)
         keep = keep_mask(psnrs, self.conf.min_psnr, self.conf.psnr_margin)
         for c, value, kept in zip(candidates, psnrs, keep):
             c.psnr, c.kept = float(value), bool(kept)
@@ -126,7 +178,7 @@ class Localizer:
         conf = self.conf
         pose = matrix_from_rigid(candidate.cam_from_world)
         if conf.refine == "pnp":
-            result = refine_pnp(self.map, frame, pose, conf)
+            result = refine_pnp(self.map, frame, pose, conf, self.views)
             candidate.num_inliers, candidate.match_inliers = result.num_inliers, result.match_inliers
             candidate.num_matches, candidate.inlier_mask = result.num_matches, result.inlier_mask
             candidate.iterations, candidate.reason = result.iterations, result.reason
@@ -164,7 +216,7 @@ class Localizer:
         conf = self.conf
         pose = matrix_from_rigid(candidate.refined if refined else candidate.cam_from_world)
         try:
-            result = finish_with_photos(photos, frame.raw, pose, conf, conf.min_inliers if refined else
+            result = finish_with_photos(photos, frame, pose, conf, conf.min_inliers if refined else
                                         conf.accept_inliers, conf.photo_max_change if refined else None,
                                         coarse_poses, None if structure is None else
                                         (structure.points2D, structure.points3D))

@@ -78,16 +78,24 @@ def extraction_size(width: int, height: int, conf: str | dict[str, Any]) -> tupl
 
 @dataclass
 class PhotoFeatures:
-    """Features of one mapping photo (full-resolution pixels) and the 3D point at each keypoint (``[N]``, -1:
-    none)."""
+    """Features of one mapping photo (full-resolution pixels), the 3D point at each keypoint (``point3D_ids``
+    ``[N]``, -1: none) and its position (``points3D`` ``[N, 3]``, NaN: none)."""
 
     features: Features
     point3D_ids: np.ndarray
+    points3D: np.ndarray
+
+    @classmethod
+    def of(cls, features: Features, point3D_ids: np.ndarray, model: pycolmap.Reconstruction) -> PhotoFeatures:
+        xyz = np.full((len(point3D_ids), 3), np.nan)
+        for i in np.flatnonzero(point3D_ids >= 0):
+            xyz[i] = model.points3D[int(point3D_ids[i])].xyz
+        return cls(features, point3D_ids, xyz)
 
     def with_points(self) -> PhotoFeatures:
         """Only the keypoints that carry a 3D point: the only ones a 2D-3D match can come from."""
         keep = self.point3D_ids >= 0
-        return PhotoFeatures(self.features.subset(keep), self.point3D_ids[keep])
+        return PhotoFeatures(self.features.subset(keep), self.point3D_ids[keep], self.points3D[keep])
 
 
 class ReferencePhotos:
@@ -169,8 +177,8 @@ class ReferencePhotos:
             return self._features[key]
         feats = self._extract(image, conf)
         scale = image.camera.width / extraction_size(image.camera.width, image.camera.height, conf)[0]
-        self._features[key] = out = PhotoFeatures(feats, associate_points3D(feats.keypoints, image,
-                                                                            tolerance_px * scale))
+        point_ids = associate_points3D(feats.keypoints, image, tolerance_px * scale)
+        self._features[key] = out = PhotoFeatures.of(feats, point_ids, self.model)
         while len(self._features) > self.max_cached:
             self._features.popitem(last=False)
         return out
@@ -195,10 +203,7 @@ class ReferencePhotos:
             try:
                 with np.load(cached) as f:
                     if str(f["version"]) == version:
-                        return Features(
-                            f["keypoints"], f["scores"], f["descriptors"], tuple(f["image_size"].tolist()),
-                            scales=f["scales"] if "scales" in f.files else None,
-                            oris=f["oris"] if "oris" in f.files else None, extractor=str(f["extractor"]) or None)
+                        return Features.from_arrays(f)
             except FileNotFoundError:
                 pass
             except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # damaged: extract again
@@ -206,11 +211,8 @@ class ReferencePhotos:
         pixels, _ = load_image(path, image.camera)
         feats = extract(pixels, conf)
         if cached is not None:
-            arrays = {"scales": feats.scales, "oris": feats.oris}  # SIFT only
             buffer = _io.BytesIO()
-            np.savez(buffer, keypoints=feats.keypoints, scores=feats.scores, descriptors=feats.descriptors,
-                     image_size=np.array(feats.image_size), extractor=np.array(feats.extractor or ""),
-                     version=np.array(version), **{k: v for k, v in arrays.items() if v is not None})
+            np.savez(buffer, version=np.array(version), **feats.arrays())
             try:
                 conf_file = folder / "conf.json"
                 if not conf_file.is_file():  # says which conf a folder holds, for whoever cleans the cache
@@ -250,7 +252,7 @@ def photo_correspondences(photos: ReferencePhotos, query_features: Features, cho
     """The query's 2D-3D matches through the ``chosen`` photos: the query (``query_features``, full-resolution
     pixels) matched with each photo, each match to a photo keypoint with a 3D point kept once per (query keypoint,
     3D point) in the order found. Returns (points2D [M, 2], points3D [M, 3], raw matches)."""
-    pairs: dict[tuple[int, int], None] = {}
+    pairs: dict[tuple[int, int], np.ndarray] = {}
     num_matches = 0
     for image in chosen:
         ref = photos.features(image, conf.features, conf.photo_association_px)
@@ -258,22 +260,75 @@ def photo_correspondences(photos: ReferencePhotos, query_features: Features, cho
             ref = ref.with_points()
         matches, _ = match_features(query_features, ref.features, conf.features)
         num_matches += len(matches)
-        point_ids = ref.point3D_ids[matches[:, 1]]
-        tied = point_ids >= 0
-        pairs.update(dict.fromkeys(zip(matches[tied, 0].tolist(), point_ids[tied].tolist())))
+        for q, r in matches[ref.point3D_ids[matches[:, 1]] >= 0].tolist():
+            pairs.setdefault((q, int(ref.point3D_ids[r])), ref.points3D[r])
     points2D = query_features.keypoints[[q for q, _ in pairs]].astype(np.float64).reshape(-1, 2)
-    points3D = np.array([photos.model.points3D[pid].xyz for _, pid in pairs]).reshape(-1, 3)
-    return points2D, points3D, num_matches
+    return points2D, np.array(list(pairs.values())).reshape(-1, 3), num_matches
 
 
-def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
+def guided_correspondences(photos: ReferencePhotos, query_features: Features, chosen: Sequence[pycolmap.Image],
+                           cam_from_world: np.ndarray, camera: pycolmap.Camera, window_px: float,
+                           conf: LocalizerConf) -> tuple[np.ndarray, np.ndarray, int]:
+    """The query's 2D-3D matches through the ``chosen`` photos, guided by a pose: each 3D point that a photo
+    keypoint observes is projected into the query with ``cam_from_world`` [4, 4] and ``camera`` (the query's, any
+    model) and takes, among the query keypoints within ``window_px`` of it, the one whose descriptor is most
+    similar to that photo keypoint's, if at least ``conf.photo_guided_similarity`` (cosine); each query keypoint
+    keeps its most similar point. A pose from the render rounds is right to a few pixels, so a small window
+    replaces the matcher's attention over every keypoint pair (milliseconds instead of a network pass per photo).
+    Returns (points2D [M, 2], points3D [M, 3], candidate pairs within the window)."""
+    refs = [photos.features(image, conf.features, conf.photo_association_px).with_points() for image in chosen]
+    descriptors = np.concatenate([ref.features.descriptors for ref in refs])
+    xyz = np.concatenate([ref.points3D for ref in refs])
+    if not len(xyz) or not len(query_features):
+        return np.zeros((0, 2)), np.zeros((0, 3)), 0
+    cam = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    uv = np.full((len(cam), 2), 1e9)  # far from every keypoint: no match
+    front = cam[:, 2] > 1e-6
+    if front.any():
+        uv[front] = camera.img_from_cam(cam[front], check_cheirality=False)
+    uv[~np.isfinite(uv).all(axis=1)] = 1e9
+    tree = cKDTree(query_features.keypoints.astype(np.float64))
+    distance, nearest = tree.query(uv, k=8, distance_upper_bound=window_px)
+    within = np.isfinite(distance)  # [P, 8]; out-of-window neighbours are index len(keypoints)
+    padded = np.concatenate([query_features.descriptors, np.zeros((1, descriptors.shape[1]), np.float32)])
+    similarity = np.einsum("pd,pkd->pk", descriptors, padded[nearest])
+    similarity[~within] = -np.inf
+    best = np.argmax(similarity, axis=1)
+    rows = np.arange(len(best))
+    score, keypoint = similarity[rows, best], nearest[rows, best]
+    ok = score >= conf.photo_guided_similarity
+    # each query keypoint keeps its most similar point
+    order = np.argsort(-score[ok], kind="stable")
+    keypoint, points3D = keypoint[ok][order], xyz[ok][order]
+    _, first = np.unique(keypoint, return_index=True)
+    return query_features.keypoints[keypoint[first]].astype(np.float64), points3D[first], int(within.sum())
+
+
+def query_features_for_photos(frame: Frame, conf: LocalizerConf) -> Features:
+    """The query's features for the photo finish, in the pixels of the query as given (``frame.raw``):
+    extracted from it (``conf.photo_query_features == "full"``), or the working frame's (``"working"``: those the
+    render rounds matched, no second extraction) moved into its pixels through the pinhole cameras."""
+    if conf.photo_query_features == "full" or frame.raw is frame:
+        return frame.raw.features(conf.features)
+    working = frame.features(conf.feature_conf)
+    rays = frame.camera.cam_from_img(working.keypoints.astype(np.float64))
+    keypoints = frame.raw.camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], axis=1),
+                                              check_cheirality=False)
+    return Features(keypoints.astype(np.float32), working.scores, working.descriptors, frame.raw.size,
+                    working.scales, working.oris, working.extractor)
+
+
+def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
                        min_inliers: int, max_change: float | None, coarse_poses: Sequence[np.ndarray] = (),
                        extra: tuple[np.ndarray, np.ndarray] | None = None) -> PhotoResult:
-    """Re-estimate ``cam_from_world`` [4, 4] of the full-resolution ``query`` (any camera model) from the photos
-    nearest to it and to ``coarse_poses`` [4, 4] (see the module docstring), with ``extra`` 2D-3D matches
-    (points2D [M, 2] in the query's pixels, points3D [M, 3], e.g. hloc's) in the same PnP; the pose is accepted with
-    ``min_inliers`` inliers and, unless ``max_change`` is None, at most that far from ``cam_from_world`` (radians +
-    translation relative to the scene depth)."""
+    """Re-estimate ``cam_from_world`` [4, 4] of the query (``frame``: its working frame; the PnP runs in the
+    pixels of the query as given, ``frame.raw``, any camera model) from the photos nearest to it and to
+    ``coarse_poses`` [4, 4] (see the module docstring), with ``extra`` 2D-3D matches (points2D [M, 2] in the
+    query's pixels, points3D [M, 3], e.g. hloc's) in the same PnP; the pose is accepted with ``min_inliers`` inliers
+    and, unless ``max_change`` is None, at most that far from ``cam_from_world`` (radians + translation relative to
+    the scene depth). With ``conf.photo_matching == "guided"`` and a ``max_change`` (a refined pose to guide by),
+    :func:`guided_correspondences`, else the matcher with each photo (:func:`photo_correspondences`)."""
+    query = frame.raw
     result = PhotoResult()
     start = time.perf_counter()
     chosen = photos.choose(cam_from_world, coarse_poses, conf.photos, conf.photo_retrieved, conf.photo_max_angle)
@@ -281,21 +336,30 @@ def finish_with_photos(photos: ReferencePhotos, query: Frame, cam_from_world: np
     if not chosen:
         result.reason = f"no mapping photo looks within {conf.photo_max_angle} deg of the poses"
         return result
-    query_features = query.features(conf.features)
+    query_features = query_features_for_photos(frame, conf)
     start = tick(result.timings, "extract", start)
-    points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf)
-    if extra is not None:
-        points2D, points3D = np.concatenate([points2D, extra[0]]), np.concatenate([points3D, extra[1]])
-    start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
-    result.num_points = len(points2D)
-    if len(points2D) < max(min_inliers, 4):
-        result.reason = f"{len(points2D)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
-        return result
-    ret = estimate_pose(points2D, points3D, query.camera, conf.photo_max_error)
-    tick(result.timings, "pnp", start)
-    if ret is None:
-        result.reason = f"no PnP pose from {len(points2D)} 2D-3D matches"
-        return result
+    guided = conf.photo_matching == "guided" and max_change is not None
+    pose, ret = cam_from_world, None
+    # the matcher: one pass; guided: one pass per window, each around the pose of the one before
+    for window in conf.photo_guided_px if guided else (None,):
+        if guided:
+            points2D, points3D, result.num_matches = guided_correspondences(photos, query_features, chosen, pose,
+                                                                            query.camera, window, conf)
+        else:
+            points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf)
+        if extra is not None:
+            points2D, points3D = np.concatenate([points2D, extra[0]]), np.concatenate([points3D, extra[1]])
+        start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
+        result.num_points = len(points2D)
+        if len(points2D) < max(min_inliers, 4):
+            result.reason = f"{len(points2D)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
+            return result
+        ret = estimate_pose(points2D, points3D, query.camera, conf.photo_max_error)
+        start = tick(result.timings, "pnp", start)
+        if ret is None:
+            result.reason = f"no PnP pose from {len(points2D)} 2D-3D matches"
+            return result
+        pose = matrix_from_rigid(ret["cam_from_world"])
     result.cam_from_world = matrix_from_rigid(ret["cam_from_world"])
     result.num_inliers, result.inlier_mask = int(ret["num_inliers"]), np.asarray(ret["inlier_mask"], dtype=bool)
     depth = points3D @ cam_from_world[:3, :3].T[:, 2] + cam_from_world[2, 3]

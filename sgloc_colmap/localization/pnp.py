@@ -24,13 +24,14 @@ import cv2
 import numpy as np
 import pycolmap
 
-from ..features import extract, match_features
+from ..features import match_features
 from ..io import matrix_from_rigid
 from ..mapping import SplatMap
 from .config import LocalizerConf
 from .frame import Frame
 from .geometry import lift, liftable, pose_change
 from .rendering import render_numpy
+from .views import ViewCache, render_view
 
 
 @dataclass
@@ -114,23 +115,26 @@ def _lifted(render: dict[str, np.ndarray], render_points: np.ndarray, query_poin
 
 
 def correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
-                    timings: dict[str, float]) -> Correspondences:
-    """Render at ``cam_from_world`` [4, 4], match the render with the query and lift the render's keypoints."""
+                    timings: dict[str, float], views: ViewCache | None = None) -> Correspondences:
+    """Match the query with the map's render at ``cam_from_world`` [4, 4] (from ``views``, else rendered here) and
+    take the world points of the render's matched keypoints."""
     start = time.perf_counter()
-    render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend)
-    start = tick(timings, "render", start)
+    view = (render_view(splat_map, cam_from_world, frame.camera, conf) if views is None
+            else views.get(cam_from_world, frame.camera))
+    start = tick(timings, "render", start)  # with the render's extraction
     features = conf.feature_conf
     query_features = frame.features(features)
-    render_features = extract(render["rgb"], features)
     start = tick(timings, "extract", start)
-    matches, _ = match_features(query_features, render_features, features)
+    matches, _ = match_features(query_features, view.features, features)
     start = tick(timings, "match", start)
-    render_points = render_features.keypoints[matches[:, 1]].astype(np.float64)
+    num_matches = len(matches)
+    matches = matches[np.isfinite(view.points3D[matches[:, 1], 0])]  # lifted where the depth is trustworthy
+    render_points = view.features.keypoints[matches[:, 1]].astype(np.float64)
     query_points = query_features.keypoints[matches[:, 0]].astype(np.float64)
     if conf.subpixel_px > 0 and len(matches):
-        query_points = subpixel(render["rgb"], frame.image, render_points, query_points, conf.subpixel_px)
+        query_points = subpixel(view.rgb, frame.image, render_points, query_points, conf.subpixel_px)
         tick(timings, "subpixel", start)
-    return _lifted(render, render_points, query_points, frame, cam_from_world, conf, len(matches))
+    return Correspondences(query_points, view.points3D[matches[:, 1]], num_matches, view.depth_scale)
 
 
 def tracked_correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
@@ -168,8 +172,10 @@ def estimate_pose(points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.C
     return pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, options, refinement)
 
 
-def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf) -> PnPResult:
-    """Up to ``conf.pnp_iterations`` render -> match (or track) -> PnP rounds from ``cam_from_world`` [4, 4].
+def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
+               views: ViewCache | None = None) -> PnPResult:
+    """Up to ``conf.pnp_iterations`` render -> match (or track) -> PnP rounds from ``cam_from_world`` [4, 4]
+    (``views``: where the first round's render is kept, :mod:`.views`; None: rendered here).
 
     Matcher rounds repeat from each new pose until one finds ``conf.min_inliers`` inliers (a pose from too few
     inliers may still be closer: its render matches better), for at most ``conf.max_match_rounds`` rounds and only
@@ -182,8 +188,10 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
     pose = result.cam_from_world
     for iteration in range(1, conf.pnp_iterations + 1):
         matched = result.success  # a matcher round has succeeded: this round refines
-        round_fn = tracked_correspondences if matched and conf.pnp_track else correspondences
-        corr = round_fn(splat_map, frame, pose, conf, result.timings)
+        if matched and conf.pnp_track:
+            corr = tracked_correspondences(splat_map, frame, pose, conf, result.timings)
+        else:
+            corr = correspondences(splat_map, frame, pose, conf, result.timings, views if iteration == 1 else None)
         start = time.perf_counter()
         ret = None
         if len(corr.points2D) >= 4:

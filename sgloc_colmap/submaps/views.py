@@ -60,7 +60,8 @@ class MapViews:
         return max(max(v.camera.width, v.camera.height) for v in self.views)
 
     @functools.cached_property
-    def _source_cameras(self) -> dict[str, pycolmap.Camera] | None:
+    def source_cameras(self) -> dict[str, pycolmap.Camera] | None:
+        """The camera of each mapping image in the map's source COLMAP model, by name (None: no readable model)."""
         try:
             model = load_reconstruction(self.source_model) if self.source_model else None
         except InputError as e:
@@ -76,7 +77,7 @@ class MapViews:
         Raises:
             InputError: the image is missing or unreadable.
         """
-        cameras = self._source_cameras
+        cameras = self.source_cameras
         camera = cameras.get(view.name) if cameras else None
         image, _ = load_image(self.image_dir / view.name, camera, max(view.camera.width, view.camera.height),
                               undistort=camera is not None)
