@@ -42,6 +42,8 @@ def test_map_has_all_stages(built: tuple[Path, dict]) -> None:
     # the submaps' renders for the mapping camera: a query taken with it finds its filter and first pnp round ready
     assert result["views"]["views"] == 2 * len(submaps) and result["views"]["rendered"] == result["views"]["views"]
     assert json.loads((out / "cache" / "render_views" / "precomputed.json").read_text()) == result["views"]
+    photos = result["photo_features"]  # and every mapping photo's features for the photo finish
+    assert photos["photos"] == photos["extracted"] == len(list((out / "cache" / "photo_features").rglob("*.npz")))
 
 
 def test_resume_skips_finished_stages(built: tuple[Path, dict], monkeypatch: pytest.MonkeyPatch) -> None:
@@ -53,7 +55,8 @@ def test_resume_skips_finished_stages(built: tuple[Path, dict], monkeypatch: pyt
     monkeypatch.setattr(build_map.mapping, "main", fail)
     result = build_map.main("unused", "unused", out, resume=True)
     assert result["num_submaps"] == len(load_submaps(out)) and result["retrieval"] is None
-    assert result["views"]["rendered"] == 0  # all on disk already
+    views = json.loads((out / "cache" / "render_views" / "precomputed.json").read_text())
+    assert result["views"] == views and views["rendered"] == views["views"]  # all on disk: the first record stands
     assert json.loads((out / "map.json").read_text())["format_version"] == 1
 
 

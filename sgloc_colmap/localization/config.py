@@ -99,8 +99,9 @@ class LocalizerConf:
     photo_guided_px: tuple[float, ...] = (24.0, 6.0)  # "guided": the window around each projected point (pixels
     # of the query as given), one pass per window, each from the pose of the pass before
     photo_guided_similarity: float = 0.5  # "guided": least cosine similarity of the descriptors
-    photo_query_features: str = "working"  # "working": the render rounds' (working resolution) mapped into the
-    # query's pixels, no second extraction; "full": extracted from the query as given
+    photo_query_features: str = "full"  # "full": extracted from the query as given; "working": the render rounds'
+    # (working resolution) moved into its pixels, no second extraction: faster, less accurate on queries larger
+    # than the working resolution
     photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones
     photo_disk_cache: bool = True  # keep the photos' features in MAP_DIR/cache/photo_features/ across runs
     render_disk_cache: bool = True  # keep the coarse poses' renders (filter, first pnp round: render, features,

@@ -109,7 +109,7 @@ class Localizer:
         """Make the filter's and the first pnp round's render (:mod:`.views`) of every submap's pose for the camera
         of its mapping image in the source model (as a query taken with that camera sees it: undistorted, at the
         working resolution), into the disk cache; ``MAP_DIR/cache/render_views/precomputed.json`` says how many and
-        how long. Returns that record (``{"views", "rendered", "seconds"}``)."""
+        how long it took to make them. Returns that record (``{"views", "rendered", "seconds"}``)."""
         from ..submaps import MapViews, load_submaps
 
         start, before = time.perf_counter(), self.views.misses
@@ -128,26 +128,36 @@ class Localizer:
             self.views.get(submap.cam_from_world, working[key][1], matching=False)
         record = {"views": 2 * len(submaps), "rendered": self.views.misses - before,
                   "seconds": round(time.perf_counter() - start, 2)}
-        if self.views.cache_dir is not None:
-            atomic_write(self.views.cache_dir / PRECOMPUTED, json.dumps(record, indent=1))
         logger.info(f"render views: {record['rendered']} of {record['views']} made in {record['seconds']:.0f} s")
-        return record
+        return self._record(self.views.cache_dir, record, record["rendered"] == 0)
 
     def precompute_photo_features(self) -> dict[str, Any]:
         """Extract the features of every mapping photo for the photo finish into its disk cache
         (``MAP_DIR/cache/photo_features/``), as hloc extracts its reference features once; ``precomputed.json``
-        there says how many and how long. Returns that record (``{"photos", "seconds"}``, or ``{"skipped": why}``
-        where the map has no photos to finish with)."""
+        there says how many and how long it took to extract them. Returns that record (``{"photos", "extracted",
+        "seconds"}``, or ``{"skipped": why}`` where the map has no photos to finish with)."""
         photos = self.reference_photos
         if isinstance(photos, str) or not self.conf.photo_disk_cache:
             return {"skipped": photos if isinstance(photos, str) else "photo_disk_cache is off"}
-        start = time.perf_counter()
+        start, before = time.perf_counter(), photos.extracted
         for image in photos.images:
             photos.features(image, self.conf.features, self.conf.photo_association_px)
-        record = {"photos": len(photos.images), "seconds": round(time.perf_counter() - start, 2)}
-        if photos.cache_dir is not None:  # None: the cache could not be written
-            atomic_write(photos.cache_dir / PRECOMPUTED, json.dumps(record, indent=1))
-        logger.info(f"photo features: {record['photos']} photos ready in {record['seconds']:.0f} s")
+        record = {"photos": len(photos.images), "extracted": photos.extracted - before,
+                  "seconds": round(time.perf_counter() - start, 2)}
+        logger.info(f"photo features: {record['extracted']} of {record['photos']} photos extracted in "
+                    f"{record['seconds']:.0f} s")
+        return self._record(photos.cache_dir, record, record["extracted"] == 0)
+
+    @staticmethod
+    def _record(folder: Path | None, record: dict[str, Any], found_all: bool) -> dict[str, Any]:
+        """Write ``record`` as ``folder``'s precomputed.json, except where this call found everything made (the
+        record of the call that made it stands); return the record in the file."""
+        if folder is None:  # the cache could not be written
+            return record
+        path = folder / PRECOMPUTED
+        if found_all and path.is_file():
+            return json.loads(path.read_text())
+        atomic_write(path, json.dumps(record, indent=1))
         return record
 
     # --- the stages -------------------------------------------------------------------------------------------

@@ -13,9 +13,13 @@ nearest to the pose and the ``conf.photo_retrieved`` nearest to the coarse candi
 retrieval pairs give it: where the refined pose has moved away from the mapping path, the nearest photos all lie
 on one side of it, and the retrieved ones see the scene from elsewhere too), each with a viewing direction within
 ``conf.photo_max_angle``; their features at the feature conf's resolution (cached per photo), each keypoint tied to
-the 3D point observed within ``conf.photo_association_px`` of it; the query (full resolution, as given: distorted
-pixels are not resampled, as the photos' are not, and PnP takes its camera model) matched with each photo; PnP +
-LO-RANSAC over the unique (query keypoint, 3D point) pairs. The query keypoints are used as detected: the photos
+the 3D point observed within ``conf.photo_association_px`` of it; the query's keypoints in its pixels as given
+(distorted pixels are not resampled, as the photos' are not, and PnP takes its camera model): extracted from it,
+or the render rounds' working-resolution keypoints moved there (:func:`query_features_for_photos`); 2D-3D matches either guided
+by the refined pose (:func:`guided_correspondences`: each photo's 3D points projected into the query take the most
+similar query keypoint within a window, no network) or by the feature matcher with each photo
+(:func:`photo_correspondences`, also where no refined pose guides: the fallback below); PnP + LO-RANSAC over the
+unique (query keypoint, 3D point) pairs. The query keypoints are used as detected: the photos
 are seen from other viewpoints, and a translation-only tracker (the render rounds' sub-pixel step) is biased by the
 perspective change between them (demo, exact ground truth: 0.46 cm with it, 0.25 cm without). The new pose
 replaces the render-based one when it has ``conf.min_inliers`` inliers and lies within ``conf.photo_max_change``
@@ -126,6 +130,7 @@ class ReferencePhotos:
         self.directions = np.stack([im.viewing_direction() for im in self.images])
         self._features: OrderedDict[tuple[str, str], PhotoFeatures] = OrderedDict()
         self.max_cached, self.cache_dir = max_cached, None if cache_dir is None else Path(cache_dir)
+        self.extracted = 0  # photos whose features were extracted (not read from the disk cache)
 
     @classmethod
     def from_source(cls, info: dict[str, Any], names: set[str], model: str | Path | None = None,
@@ -210,6 +215,7 @@ class ReferencePhotos:
                 logger.debug(f"photo features cache: {cached} unreadable ({e}), extracting again")
         pixels, _ = load_image(path, image.camera)
         feats = extract(pixels, conf)
+        self.extracted += 1
         if cached is not None:
             buffer = _io.BytesIO()
             np.savez(buffer, version=np.array(version), **feats.arrays())
