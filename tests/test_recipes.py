@@ -138,7 +138,11 @@ def test_build_map_resumes_and_skips_what_exists(tmp_path, monkeypatch):
         (map_dir / done).parent.mkdir(parents=True, exist_ok=True)
         (map_dir / done).write_text("{}")
     steps.build_map(tmp_path / "sfm", tmp_path / "images", map_dir)
-    assert len(calls) == 4  # complete: skipped
+    assert len(calls) == 5 and calls[-1] == (True, False)  # the localizer's renders missing: resume for them
+    (map_dir / steps.VIEWS_DONE).parent.mkdir(parents=True)
+    (map_dir / steps.VIEWS_DONE).write_text("{}")
+    steps.build_map(tmp_path / "sfm", tmp_path / "images", map_dir)
+    assert len(calls) == 5  # complete: skipped
 
 
 def test_localize_resumes_partial_results_and_skips_complete_ones(tmp_path, monkeypatch):

@@ -15,9 +15,9 @@ on one side of it, and the retrieved ones see the scene from elsewhere too), eac
 ``conf.photo_max_angle``; their features at the feature conf's resolution (cached per photo), each keypoint tied to
 the 3D point observed within ``conf.photo_association_px`` of it; the query's keypoints in its pixels as given
 (distorted pixels are not resampled, as the photos' are not, and PnP takes its camera model): extracted from it,
-or the render rounds' working-resolution keypoints moved there (:func:`query_features_for_photos`); 2D-3D matches either guided
-by the refined pose (:func:`guided_correspondences`: each photo's 3D points projected into the query take the most
-similar query keypoint within a window, no network) or by the feature matcher with each photo
+or the render rounds' working-resolution keypoints moved there (:func:`query_features_for_photos`); 2D-3D matches
+either guided by the refined pose (:func:`guided_correspondences`: each photo's 3D points projected into the query
+take the most similar query keypoint within a window, no network) or by the feature matcher with each photo
 (:func:`photo_correspondences`, also where no refined pose guides: the fallback below); PnP + LO-RANSAC over the
 unique (query keypoint, 3D point) pairs. The query keypoints are used as detected: the photos
 are seen from other viewpoints, and a translation-only tracker (the render rounds' sub-pixel step) is biased by the
