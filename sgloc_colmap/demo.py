@@ -126,6 +126,9 @@ def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1
     from data_tools import colmap_project, seven_scenes, synthetic_scene
 
     from . import evaluate, localize_sfm, mapping
+    from .localization import Localizer
+    from .localization.views import CACHE_DIR as VIEWS_CACHE
+    from .localization.views import PRECOMPUTED
     from .retrieval import train_retrieval
     from .submaps import build_submaps
 
@@ -142,6 +145,8 @@ def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1
          iterations=iterations, every=every, seed=seed, overwrite=True)
     step("submaps", map_dir / "submaps" / "submaps.json", build_submaps, map_dir)
     step("semantic retrieval", map_dir / "retrieval" / "retrieval.json", train_retrieval, map_dir)
+    step("submap renders for the localizer", map_dir / VIEWS_CACHE / PRECOMPUTED,
+         lambda: Localizer(map_dir).precompute_views())  # as `sgloc map` ends
     queries, names = query_subset(converted / "queries_with_intrinsics.txt", out_dir, num_queries)
     list_test = out_dir / f"list_test_{len(names)}.txt"
     list_test.write_text("\n".join(names))
