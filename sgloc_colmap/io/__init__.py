@@ -1,5 +1,6 @@
 """COLMAP models, cameras, images and hloc file formats: the package's boundary with files."""
 
+from .cache import read_entry, write_entry
 from .colmap import (
     camera_problem,
     intrinsics_matrix,
@@ -44,7 +45,7 @@ __all__ = [
     "format_camera", "intrinsics_matrix", "is_pinhole", "load_image", "load_reconstruction", "logs_path_for",
     "matrix_from_rigid", "owned_by_this_run", "parse_image_list",
     "parse_image_lists", "parse_poses", "parse_retrieval", "pinhole_camera", "qvec_tvec_from_rigid",
-    "read_image", "read_keypoints", "read_logs", "read_matches", "registered_images", "resize_image",
+    "read_entry", "read_image", "read_keypoints", "read_logs", "read_matches", "registered_images", "resize_image",
     "rigid_from_matrix", "rigid_from_qvec_tvec", "scaled_size", "undistort_image", "validate_project", "write_image",
-    "write_image_list", "write_logs", "write_pairs", "write_poses",
+    "write_entry", "write_image_list", "write_logs", "write_pairs", "write_poses",
 ]

@@ -36,11 +36,9 @@ Pixel convention: COLMAP (top-left pixel centre at (0.5, 0.5)), full-resolution 
 from __future__ import annotations
 
 import hashlib
-import io as _io
 import itertools
 import json
 import time
-import zipfile
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -54,7 +52,7 @@ from scipy.spatial import cKDTree
 from .. import logger
 from ..errors import InputError
 from ..features import Features, extract, match_features, resolve_conf, weights_version
-from ..io import atomic_write, load_image, load_reconstruction, matrix_from_rigid, scaled_size
+from ..io import atomic_write, load_image, load_reconstruction, matrix_from_rigid, read_entry, scaled_size, write_entry
 from .config import LocalizerConf
 from .frame import Frame
 from .geometry import pose_change
@@ -205,25 +203,18 @@ class ReferencePhotos:
         if cached is not None and path.is_file():
             stat = path.stat()  # a replaced photo has another size or time
             version = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, weights_version()])
-            try:
-                with np.load(cached) as f:
-                    if str(f["version"]) == version:
-                        return Features.from_arrays(f)
-            except FileNotFoundError:
-                pass
-            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # damaged: extract again
-                logger.debug(f"photo features cache: {cached} unreadable ({e}), extracting again")
+            arrays = read_entry(cached, version)
+            if arrays is not None:
+                return Features.from_arrays(arrays)
         pixels, _ = load_image(path, image.camera)
         feats = extract(pixels, conf)
         self.extracted += 1
         if cached is not None:
-            buffer = _io.BytesIO()
-            np.savez(buffer, version=np.array(version), **feats.arrays())
             try:
                 conf_file = folder / "conf.json"
                 if not conf_file.is_file():  # says which conf a folder holds, for whoever cleans the cache
                     atomic_write(conf_file, json.dumps(conf, indent=1, sort_keys=True))
-                atomic_write(cached, buffer.getvalue())
+                write_entry(cached, version, feats.arrays())
             except OSError as e:  # a read-only map: memory only
                 logger.warning(f"photo features cache: cannot write {cached} ({e}); not caching on disk")
                 self.cache_dir = None
@@ -366,7 +357,7 @@ def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np
             result.reason = f"no PnP pose from {len(points2D)} 2D-3D matches"
             return result
         pose = matrix_from_rigid(ret["cam_from_world"])
-    result.cam_from_world = matrix_from_rigid(ret["cam_from_world"])
+    result.cam_from_world = pose
     result.num_inliers, result.inlier_mask = int(ret["num_inliers"]), np.asarray(ret["inlier_mask"], dtype=bool)
     depth = points3D @ cam_from_world[:3, :3].T[:, 2] + cam_from_world[2, 3]
     change = pose_change(cam_from_world, result.cam_from_world, float(np.median(np.abs(depth))))

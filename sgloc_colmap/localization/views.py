@@ -9,18 +9,17 @@ pose, the camera (the query's working camera), the map's splats, the feature con
 (``MAP_DIR/cache/render_views/<key>.npz``; an entry is used only when it was made from the same splats file, by
 size and time, and the same weight files), and ``sgloc map``'s last step
 (:meth:`.localizer.Localizer.precompute_views`) makes the views of every submap for the cameras of the mapping
-images, so the queries taken with them find theirs ready. A query
-with another camera makes its own on first use. Cached and fresh views are the same numbers: the render is stored
-as 8-bit, the precision the matcher and the tracker read it at.
+images, so the queries taken with them find theirs ready. A query with another camera makes its own on first use.
+Cached and fresh views are the same numbers: the matching render is quantized to 8 bits before its features are
+extracted (the precision the matcher and the tracker read an image at), and stored as such.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io as _io
 import json
-import zipfile
 from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import pycolmap
 
 from .. import logger
 from ..features import Features, extract, weights_version
-from ..io import atomic_write, intrinsics_matrix
+from ..io import intrinsics_matrix, read_entry, write_entry
 from ..mapping import SplatMap
 from ..mapping.splat_map import SPLATS
 from .config import LocalizerConf
@@ -59,7 +58,7 @@ class RenderedView:
         return arrays
 
     @classmethod
-    def from_arrays(cls, f) -> RenderedView:
+    def from_arrays(cls, f: Mapping[str, np.ndarray]) -> RenderedView:
         if "points3D" not in f:
             return cls(f["rgb"], depth_scale=float(f["depth_scale"]))
         return cls(f["rgb"], Features.from_arrays(f, "features."), f["points3D"], float(f["depth_scale"]))
@@ -141,23 +140,14 @@ class ViewCache:
     def _read(self, key: str) -> RenderedView | None:
         if self.cache_dir is None:
             return None
-        path = self.cache_dir / f"{key}.npz"
-        try:
-            with np.load(path) as f:
-                return RenderedView.from_arrays(f) if str(f["version"]) == self.version else None
-        except FileNotFoundError:
-            return None
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # damaged: render again
-            logger.debug(f"render views cache: {path} unreadable ({e}), rendering again")
-            return None
+        arrays = read_entry(self.cache_dir / f"{key}.npz", self.version)
+        return None if arrays is None else RenderedView.from_arrays(arrays)
 
     def _write(self, key: str, view: RenderedView) -> None:
         if self.cache_dir is None:
             return
-        buffer = _io.BytesIO()
-        np.savez(buffer, version=np.array(self.version), **view.arrays())
         try:
-            atomic_write(self.cache_dir / f"{key}.npz", buffer.getvalue())
+            write_entry(self.cache_dir / f"{key}.npz", self.version, view.arrays())
         except OSError as e:  # a read-only map: memory only
             logger.warning(f"render views cache: cannot write in {self.cache_dir} ({e}); not caching on disk")
             self.cache_dir = None
