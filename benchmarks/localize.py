@@ -1,8 +1,9 @@
 """Localization benchmark: sgloc (refine pnp, pnp+photos, and none for reference) side by side with real hloc
 (``--hloc``) and an hloc-style structure-based baseline built from sgloc's matcher (benchmarks/hloc_baseline.py),
 in one run. Prints a markdown table: median cm / deg, recall (1 cm, 1 deg) and (5 cm, 5 deg), seconds per query
-per stage, and seconds to build the reference (map: splat training + retrieval model; hloc: features, matching,
-triangulation; the DISK triangulation that seeds the map is not counted).
+per stage, and seconds to build the reference (map: splat training, retrieval model, submap renders, the photo
+finish's triangulation and features; hloc: features, matching, triangulation; the DISK triangulation that seeds the
+map is not counted).
 
 Datasets (``--datasets``; everything is cached under ``--work-dir`` and reused by the next run):
 - ``demo``: the generated room (data_tools.synthetic_scene, 7-Scenes layout) converted with depth-backprojected
@@ -30,9 +31,10 @@ localize_sfm. Then sgloc's localize_sfm called as hloc's is on the exhaustive fi
 hloc's files``: hloc's result) and with the map (``sgloc pnp, hloc's files``, ``sgloc pnp+photos, hloc's files``).
 hloc's RANSAC is seeded here too (``config``), so its rows reproduce.
 
-``pnp+photos``: pnp, then the photo finish (sgloc_colmap.localization.photos) with the 3 mapping photos nearest to
-the refined pose and the 10 nearest to the coarse candidates (``photo_retrieved``), and the baseline's triangulated
-model as its 3D points (on the real datasets that is also the map's source model).
+Each mode runs its localizer preset as shipped (``pnp+photos``: two render rounds of pnp, then the photo finish,
+sgloc_colmap.localization.photos, with the 3 mapping photos nearest to the refined pose and the 10 nearest to the
+coarse candidates, ``photo_retrieved``, its 3D points those of the map's own SIFT triangulation of its source poses,
+made by ``sgloc map`` and counted in the build seconds).
 
 ``--threads auto`` sizes the localizer's thread pools to the cores other processes leave free, query by query;
 ``--busy`` runs the sgloc rows a second time with a CPU-bound loop busy on one core (rows marked ``busy``).
@@ -61,12 +63,12 @@ from benchmarks import hloc_baseline
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import logger
 from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs
+from sgloc_colmap.localization import make_conf
 
 ROOT = Path(__file__).resolve().parents[1]
 
 DATASETS_DIR = ROOT.parent / "shared" / "datasets"
 FEATURES = "disk+lightglue"
-PHOTOS = 3  # mapping photos of the pnp+photos mode
 RANSAC_SEED = 0  # the baseline's, as sgloc's PnP: a table that reproduces (benchmarks/photo_spread.py: over seeds)
 
 
@@ -171,10 +173,9 @@ def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_tes
     """One sgloc row; ``threads``: the localizer's ``num_threads``; ``tag`` tells the results of a variant apart."""
     suffix = "".join(f"_{part}" for part in (f"threads-{threads}" if threads is not None else "", tag) if part)
     results = work / f"results_sgloc_{mode}_{queries.stem}{suffix}.txt"
-    refine, photos = ("pnp", PHOTOS) if mode == "pnp+photos" else (mode, 0)
+    conf = {"preset": mode, **({} if threads is None else {"num_threads": threads})}  # the mode's preset as is
     start = time.perf_counter()
-    steps.localize(prepared.map_dir, queries, prepared.images, results, refine, topk, photos=photos,
-                   photos_model=prepared.baseline_model, conf=None if threads is None else {"num_threads": threads})
+    steps.localize(prepared.map_dir, queries, prepared.images, results, make_conf(mode).refine, topk, conf=conf)
     wall = time.perf_counter() - start
     metrics = steps.evaluate(prepared.gt, results, list_test)
     logs = read_logs(results)
@@ -266,10 +267,7 @@ def run_hloc(prepared: Prepared, work: Path, queries: Path, list_test: Path, mod
             continue
         for mode in ("no map", *(m for m in modes if m != "none")):
             results = work / f"results_sgloc_{mode.replace(' ', '')}_hloc_{queries.stem}.txt"
-            refine, photos = ("pnp", PHOTOS) if mode == "pnp+photos" else (mode, 0)
-            with_map = {} if mode == "no map" else dict(
-                map=prepared.map_dir, images=prepared.images, refine=refine, photos=photos,
-                photos_model=prepared.baseline_model)
+            with_map = {} if mode == "no map" else dict(map=prepared.map_dir, images=prepared.images, conf=mode)
             start = time.perf_counter()
             localize_sfm.main(reference.sfm, queries, pairs, features, matches, results,
                               covisibility_clustering=False, prepend_camera_name=prepend, config=seeded, **with_map)

@@ -5,12 +5,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pycolmap
 import pytest
 
 import sgloc_colmap.build_map as build_map
 import sgloc_colmap.mapping.trainer as trainer_module
+from data_tools import triangulation
 from sgloc_colmap.cli import main as cli_main
 from sgloc_colmap.errors import InputError
+from sgloc_colmap.io import load_reconstruction
+from sgloc_colmap.localization import Localizer
 from sgloc_colmap.retrieval import SemanticRetriever
 from sgloc_colmap.submaps import load_submaps
 
@@ -44,6 +48,17 @@ def test_map_has_all_stages(built: tuple[Path, dict]) -> None:
     assert json.loads((out / "cache" / "render_views" / "precomputed.json").read_text()) == result["views"]
     photos = result["photo_features"]  # and every mapping photo's features for the photo finish
     assert photos["photos"] == photos["extracted"] == len(list((out / "cache" / "photo_features").rglob("*.npz")))
+    # ... whose 3D points are the mapping poses triangulated with those (SIFT) features: each observation of the
+    # model is a keypoint the finish extracts
+    assert photos["triangulated"]
+    (reference,) = (out / "cache" / "photo_reference").iterdir()
+    model = pycolmap.Reconstruction(str(reference))
+    assert model.num_points3D() > 0 and model.num_reg_images() == len(load_reconstruction(out / "reference").images)
+    localizer = Localizer(out)
+    photo = next(iter(localizer.reference_photos.images))
+    feats = localizer.reference_photos.features(photo, "sift", 0.1)
+    observed = sum(p.has_point3D() for p in model.images[photo.image_id].points2D)
+    assert observed > 0 and (feats.point3D_ids >= 0).sum() == observed
 
 
 def test_resume_skips_finished_stages(built: tuple[Path, dict], monkeypatch: pytest.MonkeyPatch) -> None:
@@ -53,6 +68,7 @@ def test_resume_skips_finished_stages(built: tuple[Path, dict], monkeypatch: pyt
     for name in ("build_submaps", "train_retrieval"):
         monkeypatch.setattr(build_map, name, fail)
     monkeypatch.setattr(build_map.mapping, "main", fail)
+    monkeypatch.setattr(triangulation, "main", fail)  # the photo finish's model too
     result = build_map.main("unused", "unused", out, resume=True)
     assert result["num_submaps"] == len(load_submaps(out)) and result["retrieval"] is None
     views = json.loads((out / "cache" / "render_views" / "precomputed.json").read_text())

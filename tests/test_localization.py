@@ -149,7 +149,7 @@ def test_an_antialiased_map_is_localized_at_the_matchers_resolution(room_map, sp
     assert Localizer(room_map).max_side == WIDTH
     localizer = Localizer(antialiased, {"match_max_side": 2 * WIDTH})
     assert localizer.map.rasterize_mode == "antialiased" and localizer.max_side == 2 * WIDTH
-    assert Localizer(antialiased).max_side == 1024  # disk+lightglue's resize_max
+    assert Localizer(antialiased).max_side == 1600  # the sift preset's resize_max
     image, gt = query(splat_map, 4.2, camera(2 * WIDTH, 2 * HEIGHT))
     big = pycolmap.Camera(model="PINHOLE", width=2 * WIDTH, height=2 * HEIGHT,
                           params=[2 * FOCAL, 2 * FOCAL, WIDTH, HEIGHT])
@@ -274,6 +274,9 @@ def test_bad_queries_and_confs_are_clear_errors(room_map, splat_map, tmp_path):
     assert isinstance(make_conf(LocalizerConf(topk=2), refine="icomma"), LocalizerConf)
 
 
+PHOTO_FEATURES = "disk+lightglue"  # the features whose keypoints photo_model's observations are
+
+
 def photo_model(splat_map: SplatMap, out_dir: Path) -> tuple[Path, Path]:
     """A COLMAP model of the 6 mapping views whose 3D points are the views' DISK keypoints lifted with the rendered
     depth (each observed where it was detected, as known-pose triangulation with these features gives), and the
@@ -310,7 +313,8 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     model_dir, images = photo_model(splat_map, tmp_path)
     image, gt = query(splat_map, 2.5)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
-    localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0},
+    localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0,
+                                     "photo_features": PHOTO_FEATURES},
                           source_model=model_dir, source_images=images)
     out = localizer.localize(image, camera(), coarse=coarse)
     finish = out.best.photos
@@ -391,7 +395,8 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
     assert extraction_size(3072, 2048, "disk+lightglue") == (1024, 683) == extraction_size(1024, 683, "disk+lightglue")
 
     (images / "view_03.png").unlink()  # a missing photo: logged, the render-based pose stays
-    localizer = Localizer(room_map, "pnp+photos", source_model=model_dir, source_images=images)
+    localizer = Localizer(room_map, {"preset": "pnp+photos", "photo_features": PHOTO_FEATURES},
+                          source_model=model_dir, source_images=images)
     out = localizer.localize(image, camera(), coarse=coarse)
     assert out.success and "view_03.png" in out.best.photos["reason"]
 
@@ -415,7 +420,8 @@ def test_photo_finish_can_match_only_the_photo_keypoints_with_3d_points(room_map
     out = {}
     for only in (False, True):
         localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0,
-                                         "photo_points_only": only, "photo_matching": "matcher"},
+                                         "photo_features": PHOTO_FEATURES, "photo_points_only": only,
+                                         "photo_matching": "matcher"},
                               source_model=model_dir, source_images=images)
         out[only] = localizer.localize(image, camera(), coarse=coarse)
         assert out[only].success and out[only].best.photos["accepted"]
@@ -439,6 +445,7 @@ def test_guided_photo_finish_matches_without_the_matcher(room_map, splat_map, tm
     image, gt = query(splat_map, 2.5, big)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
     localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0,
+                                     "features": PHOTO_FEATURES, "photo_features": PHOTO_FEATURES,
                                      "photo_matching": "guided", "photo_query_features": query_features},
                           source_model=model_dir, source_images=images)
     monkeypatch.setattr(photos_module, "match_features", lambda *a, **k: pytest.fail("the matcher was called"))
@@ -454,6 +461,41 @@ def test_guided_photo_finish_matches_without_the_matcher(room_map, splat_map, tm
     assert ((2 * WIDTH, 2 * HEIGHT) in extracted) == (query_features == "full")
 
 
+def test_photo_finish_model_is_triangulated_once_per_source_model(tmp_path, monkeypatch):
+    """The finish's own model (its features' triangulation of the source poses) is made once per source model and
+    feature conf, made again when the source model changes, and an interrupted run leaves no model behind."""
+    from data_tools import triangulation
+    from sgloc_colmap.localization.photos import triangulated_reference
+
+    source, images, folder = tmp_path / "sparse", tmp_path / "images", tmp_path / "photo_reference"
+    source.mkdir()
+    images.mkdir()
+    (source / "images.bin").write_bytes(b"poses")
+    calls = []
+
+    def fake_triangulation(model_dir, image_dir, out_dir, conf):
+        calls.append((Path(model_dir), conf))
+        if conf == "broken":
+            raise KeyboardInterrupt
+        (Path(out_dir) / "points3D.bin").write_bytes(b"points")
+
+    monkeypatch.setattr(triangulation, "main", fake_triangulation)
+    first, made = triangulated_reference(source, images, folder, "sift")
+    assert made and (first / "points3D.bin").is_file() and calls == [(source, "sift")]
+    assert triangulated_reference(source, images, folder, "sift") == (first, False) and len(calls) == 1
+    other, made = triangulated_reference(source, images, folder, {"preset": "sift", "extractor": {"max_keypoints": 8}})
+    assert made and other != first and len(calls) == 2  # one model per conf
+    stat = (source / "images.bin").stat()
+    os.utime(source / "images.bin", ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # the source model changed
+    assert triangulated_reference(source, images, folder, "sift") == (first, True) and len(calls) == 3
+    with pytest.raises(KeyboardInterrupt):
+        triangulated_reference(source, images, folder, "broken")
+    assert sorted(p.name for p in folder.iterdir() if not p.name.endswith(".partial")) == sorted(
+        [first.name, other.name])
+    with pytest.raises(InputError, match="source COLMAP model is missing"):
+        triangulated_reference(tmp_path / "nowhere", images, folder, "sift")
+
+
 def test_photo_finish_without_photos_keeps_the_render_based_pose(room_map, splat_map):
     """The test map records no source model: the finish is skipped with the reason, the pose is pnp's."""
     image, gt = query(splat_map, 1.5)
@@ -462,7 +504,7 @@ def test_photo_finish_without_photos_keeps_the_render_based_pose(room_map, splat
     chosen = out.best
     assert out.success and not chosen.photos["accepted"]
     assert "does not record its source" in chosen.photos["reason"]
-    plain = Localizer(room_map).localize(image, camera(), coarse=coarse)
+    plain = Localizer(room_map, {"preset": "pnp+photos", "photos": 0}).localize(image, camera(), coarse=coarse)
     assert np.allclose(matrix_from_rigid(out.cam_from_world), matrix_from_rigid(plain.cam_from_world))
 
 
@@ -498,7 +540,8 @@ def test_a_structure_pose_stands_where_the_map_agrees_and_joins_the_photo_finish
     assert errors(matrix_from_rigid(out.cam_from_world), gt)[0] < 0.02
 
     # with the photo finish, the structure's matches join the photos' in one PnP
-    photos = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0},
+    photos = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0,
+                                     "photo_features": PHOTO_FEATURES},
                        source_model=model_dir, source_images=images)
     alone = photos.localize(image, camera(), coarse=coarse)
     pooled = photos.localize(image, camera(), coarse=coarse, structure=close)

@@ -86,11 +86,12 @@ def images_with_tickets(scene: dict, folder: Path, tickets: dict[str, int]) -> P
 
 
 def assert_same(a: Any, b: Any, where: str = "") -> None:
-    """Equal logs, poses and arrays to 1e-9, timings aside (they are measured, not computed)."""
+    """Equal logs, poses and arrays to 1e-9, timings and thread counts aside (they are measured, not computed:
+    ``num_threads="auto"`` takes the cores free at each query)."""
     if isinstance(a, dict):
         assert isinstance(b, dict) and list(a) == list(b), where
         for key in a:
-            if key != "timings":
+            if key not in ("timings", "threads"):
                 assert_same(a[key], b[key], f"{where}/{key}")
     elif isinstance(a, (list, tuple)):
         assert type(a) is type(b) and len(a) == len(b), where

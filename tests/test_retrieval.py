@@ -8,6 +8,7 @@ import math
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -190,6 +191,23 @@ def test_extract_instances_attributes() -> None:
     assert (instances.labels == -1).sum() == 1
     kept = select_segments(labels, min_area=0.0, max_instances=2)
     assert sorted(np.unique(kept).tolist()) == [-1, 0, 1]  # the two largest
+
+
+def test_disk_encoder_pools_a_downscaled_pass() -> None:
+    """``scale``: the dense pass runs on the downscaled image and each segment's mean is taken at that size, the
+    colour statistics at full size; the pooled descriptors stay those of the full-resolution pass to within a few
+    degrees, at a quarter of the network's pixels (0.5)."""
+    rng = np.random.default_rng(3)
+    image = cv2.resize(rng.random((24, 32, 3), dtype=np.float32), (128, 96), interpolation=cv2.INTER_CUBIC)
+    labels = np.repeat(np.repeat(np.arange(4).reshape(2, 2), 48, axis=0), 64, axis=1)
+    labels[:8] = -1
+    full, full_global = make_encoder({"name": "disk", "scale": 1.0})(image, labels, 4)
+    half, half_global = make_encoder("disk")(image, labels, 4)
+    assert make_encoder("disk").conf["scale"] == 0.5 and full.shape == half.shape == (4, 128 + 11)
+    np.testing.assert_array_equal(full[:, 128:], half[:, 128:])  # colour statistics: full resolution both
+    cosines = (full[:, :128] * half[:, :128]).sum(1)
+    assert cosines.min() > 0.9 and float(full_global @ half_global) > 0.9
+    assert not np.allclose(full[:, :128], half[:, :128])  # another pass
 
 
 def test_segment_means_against_a_loop() -> None:

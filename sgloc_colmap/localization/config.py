@@ -49,7 +49,7 @@ class LocalizerConf:
     refine: str = "pnp"  # "pnp" | "icomma" | "none" (coarse pose of the best filtered candidate)
     topk: int = 5  # coarse candidates (semantic retrieval, or the first k of a pairs file)
     retrieval_method: str = "semantic"  # SemanticRetriever method ("semantic" | "global")
-    features: str | dict = "disk+lightglue"  # sgloc_colmap.features preset or conf
+    features: str | dict = "sift"  # sgloc_colmap.features preset or conf of the query <-> render matching
     match_max_side: int | None = None  # the matcher sees images downscaled to this (its conf's resize_max; None:
     # the working resolution); the tracking rounds and sub-pixel steps still run at the working resolution
     max_side: int | None = None  # working resolution (longer side); None: the map's training resolution (an
@@ -62,7 +62,7 @@ class LocalizerConf:
     refine_dropped: bool = True  # when no kept candidate refines, refine the dropped ones (best PSNR first)
     # Refinement budget and selection
     max_refine: int = 5  # refine at most this many kept candidates, best PSNR first (stops at an accepted one)
-    accept_inliers: int = 50  # stop refining other candidates once one has this many inliers in its matcher round ...
+    accept_inliers: int = 20  # stop refining other candidates once one has this many inliers in its matcher round ...
     accept_psnr_gain: float = 0.0  # ... and its refined render beats its coarse render by at least this (dB)
     min_inliers: int = 12  # a PnP pose with fewer inliers is a failure
     # PnP refinement (see :mod:`.pnp`)
@@ -86,6 +86,10 @@ class LocalizerConf:
     photo_retrieved: int = 10  # and this many nearest to the coarse candidates' poses, taken in turn (hloc's
     # retrieval pairs: the photos near a slightly wrong pose still see the query's scene)
     photo_max_angle: float = 60.0  # degrees between the viewing directions of the pose and of a photo
+    photo_features: str | dict | None = "sift"  # feature preset or conf of the photos and the query in the
+    # finish; its 3D points: the map's source poses triangulated with these features (MAP_DIR/cache/photo_reference,
+    # made by ``sgloc map``), or the ``source_model`` given to the Localizer as is. None: ``features``, and the
+    # source model as is (one triangulated with them, e.g. by ``sgloc convert triangulate``)
     photo_association_px: float = 0.1  # a photo keypoint takes the 3D point observed this close to it (the
     # model triangulated with these features: the same positions; any other model: only where they coincide)
     photo_max_error: float = 12.0  # RANSAC threshold, pixels of the query as given (hloc's localize_sfm default:
@@ -98,19 +102,22 @@ class LocalizerConf:
     # the most similar query keypoint near it (no network); "matcher": the feature matcher with each photo
     photo_guided_px: tuple[float, ...] = (24.0, 6.0)  # "guided": the window around each projected point (pixels
     # of the query as given), one pass per window, each from the pose of the pass before
-    photo_guided_similarity: float = 0.5  # "guided": least cosine similarity of the descriptors
+    photo_guided_similarity: float | None = None  # "guided": least cosine similarity of the descriptors (None:
+    # the extractor's, photos.GUIDED_SIMILARITY: RootSIFT's are higher than DISK's for the same pair)
     photo_query_features: str = "full"  # "full": extracted from the query as given; "working": the render rounds'
     # (working resolution) moved into its pixels, no second extraction: faster, less accurate on queries larger
     # than the working resolution
-    photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones
+    photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones ...
+    photo_fallback_inliers: int = 50  # ... and accept a pose with this many inliers (no refined pose bounds it)
     photo_disk_cache: bool = True  # keep the photos' features in MAP_DIR/cache/photo_features/ across runs
     render_disk_cache: bool = True  # keep the coarse poses' renders (filter, first pnp round: render, features,
     # lifted keypoints) in MAP_DIR/cache/render_views/ across runs (``sgloc map`` makes those of its cameras)
     # Execution
     device: str = "cpu"
     backend: str | None = None  # renderer backend (None: sgloc_colmap.render's automatic choice)
-    num_threads: int | str | None = None  # torch, numba and OpenCV threads while localizing (None: leave them as
-    # they are; "auto": the cores that other processes leave free, measured before each query)
+    num_threads: int | str | None = "auto"  # torch, numba and OpenCV threads while localizing ("auto": the cores
+    # that other processes leave free, measured before each query, so that a busy machine is not oversubscribed;
+    # None: leave them as they are)
 
     @property
     def feature_conf(self) -> str | dict[str, Any]:
@@ -120,6 +127,11 @@ class LocalizerConf:
         conf = {"preset": self.features} if isinstance(self.features, str) else dict(self.features)
         conf["extractor"] = {**conf.get("extractor", {}), "resize_max": self.match_max_side}
         return conf
+
+    @property
+    def finish_features(self) -> str | dict[str, Any]:
+        """The feature conf of the photo finish: ``photo_features``, else ``features``."""
+        return self.features if self.photo_features is None else self.photo_features
 
     def validate(self) -> None:
         """Raise InputError for values that cannot work."""
@@ -146,12 +158,19 @@ class LocalizerConf:
         if self.retrieval_method not in RETRIEVAL_METHODS:
             raise InputError(f"retrieval_method must be one of {RETRIEVAL_METHODS}, got {self.retrieval_method!r}")
         check_nested("features", resolve_conf, self.features)
+        if self.photo_features is not None:
+            check_nested("photo_features", resolve_conf, self.photo_features)
+            if self.photo_query_features == "working" and resolve_conf(self.photo_features) != resolve_conf(
+                    self.features):
+                raise InputError("photo_query_features='working' reuses the render rounds' features: it needs "
+                                 "photo_features to be None or the same conf as features")
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     "pnp": {"refine": "pnp"},
     "pnp+icomma": {"refine": "pnp", "pnp_icomma_steps": 20},
-    "pnp+photos": {"refine": "pnp", "photos": 3},
+    # the photo finish re-estimates the pose from the photos: two render rounds guide it as well as four
+    "pnp+photos": {"refine": "pnp", "photos": 3, "pnp_iterations": 2},
     "icomma": {"refine": "icomma"},
     "none": {"refine": "none"},
     "coarse": {"refine": "none", "filter": False},  # retrieval's top-1 pose, no rendering at all

@@ -23,7 +23,7 @@ import pycolmap
 from .. import logger
 from ..errors import InputError
 from ..features import resolve_conf, reuse_dense_passes
-from ..io import as_rigid, atomic_write, matrix_from_rigid, rigid_from_matrix
+from ..io import as_rigid, atomic_write, matrix_from_rigid, rigid_from_matrix, scaled_size
 from ..mapping import SplatMap
 from ..threads import FreeCores, limit_threads
 from .config import LocalizerConf, make_conf
@@ -31,7 +31,7 @@ from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
 from .geometry import pose_change
 from .icomma import refine_icomma
-from .photos import ReferencePhotos, finish_with_photos
+from .photos import ReferencePhotos, finish_with_photos, triangulated_reference
 from .pnp import refine_pnp
 from .records import Localization, PoseCandidate
 from .rendering import psnr, render_numpy
@@ -40,6 +40,7 @@ from .views import CACHE_DIR as VIEWS_CACHE
 from .views import PRECOMPUTED, ViewCache
 
 PHOTOS_CACHE = Path("cache") / "photo_features"
+PHOTO_REFERENCE = Path("cache") / "photo_reference"
 
 Coarse = Any  # a coarse pose: pycolmap.Rigid3d, [4, 4] array, {"cam_from_world", ...} or a retrieval.Candidate
 
@@ -95,10 +96,34 @@ class Localizer:
         names = {im.name for im in self.map.reference.images.values()}
         try:
             cache = self.map_dir / PHOTOS_CACHE if self.conf.photo_disk_cache else None
-            return ReferencePhotos.from_source(self.map.info, names, *self.source, cache_dir=cache)
+            model, image_dir = self.source
+            if model is None and self.conf.photo_features is not None:
+                model, _ = self.photo_reference()
+            return ReferencePhotos.from_source(self.map.info, names, model, image_dir, cache_dir=cache)
         except InputError as e:
             logger.warning(f"localize: no photo finish ({e})")
             return str(e)
+
+    def photo_reference(self) -> tuple[Path, bool]:
+        """The photo finish's COLMAP model where no ``source_model`` is given and ``conf.photo_features`` names
+        the finish's own features: the map's source model triangulated with them
+        (:func:`.photos.triangulated_reference`, in ``MAP_DIR/cache/photo_reference/``; made once, by ``sgloc
+        map`` or else at the first query that needs it). Returns (its folder, whether this call made it).
+
+        Raises:
+            InputError: the map records no source model and images, or they cannot be triangulated.
+        """
+        source = self.map.info.get("source", {})
+        model, image_dir = source.get("colmap"), self.source[1] or source.get("images")
+        if not model or not image_dir:
+            raise InputError("the map does not record its source COLMAP model and images")
+        if not Path(image_dir).is_dir():
+            raise InputError("the map's source image folder is missing", Path(image_dir))
+        try:
+            return triangulated_reference(model, image_dir, self.map_dir / PHOTO_REFERENCE,
+                                          self.conf.finish_features)
+        except OSError as e:  # e.g. a read-only map
+            raise InputError(f"cannot write the photo finish's model under {self.map_dir / PHOTO_REFERENCE} ({e})")
 
     @functools.cached_property
     def reference_poses(self) -> dict[str, pycolmap.Rigid3d]:
@@ -136,17 +161,23 @@ class Localizer:
         (``MAP_DIR/cache/photo_features/``), as hloc extracts its reference features once; ``precomputed.json``
         there says how many and how long it took to extract them. Returns that record (``{"photos", "extracted",
         "seconds"}``, or ``{"skipped": why}`` where the map has no photos to finish with)."""
+        start, triangulated = time.perf_counter(), False
+        if self.source[0] is None and self.conf.photo_features is not None:
+            try:  # timed here rather than inside the first use of reference_photos
+                _, triangulated = self.photo_reference()
+            except InputError:
+                pass  # reference_photos says why
         photos = self.reference_photos
         if isinstance(photos, str) or not self.conf.photo_disk_cache:
             return {"skipped": photos if isinstance(photos, str) else "photo_disk_cache is off"}
-        start, before = time.perf_counter(), photos.extracted
+        before = photos.extracted
         for image in photos.images:
-            photos.features(image, self.conf.features, self.conf.photo_association_px)
-        record = {"photos": len(photos.images), "extracted": photos.extracted - before,
+            photos.features(image, self.conf.finish_features, self.conf.photo_association_px)
+        record = {"photos": len(photos.images), "extracted": photos.extracted - before, "triangulated": triangulated,
                   "seconds": round(time.perf_counter() - start, 2)}
-        logger.info(f"photo features: {record['extracted']} of {record['photos']} photos extracted in "
-                    f"{record['seconds']:.0f} s")
-        return self._record(photos.cache_dir, record, record["extracted"] == 0)
+        logger.info(f"photo features: {record['extracted']} of {record['photos']} photos extracted"
+                    f"{' and triangulated' if triangulated else ''} in {record['seconds']:.0f} s")
+        return self._record(photos.cache_dir, record, record["extracted"] == 0 and not triangulated)
 
     @staticmethod
     def _record(folder: Path | None, record: dict[str, Any], found_all: bool) -> dict[str, Any]:
@@ -227,7 +258,7 @@ class Localizer:
         pose = matrix_from_rigid(candidate.refined if refined else candidate.cam_from_world)
         try:
             result = finish_with_photos(photos, frame, pose, conf, conf.min_inliers if refined else
-                                        conf.accept_inliers, conf.photo_max_change if refined else None,
+                                        conf.photo_fallback_inliers, conf.photo_max_change if refined else None,
                                         coarse_poses, None if structure is None else
                                         (structure.points2D, structure.points3D))
         except InputError as e:  # an unreadable photo: the pose stays as it is
@@ -296,8 +327,10 @@ class Localizer:
             image = np.asarray(image, dtype=np.float32) / 255.0
         frame = Frame.from_query(image, camera, self.max_side)
         timings: dict[str, float] = {}
-        if coarse is None:
-            candidates, retrieval = self.coarse_candidates(image, camera)
+        if coarse is None:  # retrieval takes the pixels undistorted once, as the frame has them
+            size = scaled_size(*frame.full.size, self.retriever.max_side)
+            pinhole = frame if size == frame.size else frame.full
+            candidates, retrieval = self.coarse_candidates(pinhole.image, pinhole.camera)
         else:
             candidates = [PoseCandidate.from_coarse(c, "given") for c in coarse][: self.conf.topk]
             retrieval = {"method": "given", "reason": None}

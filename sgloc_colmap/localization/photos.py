@@ -26,7 +26,7 @@ replaces the render-based one when it has ``conf.min_inliers`` inliers and lies 
 of it (radians + translation relative to the scene depth), so a wrong association cannot move a right pose far.
 When no candidate could be refined against the renders, the same step from the best coarse candidates (at most
 ``conf.photo_fallbacks``) is what hloc does with retrieved images; its pose is accepted with
-``conf.accept_inliers`` inliers.
+``conf.photo_fallback_inliers`` inliers.
 
 It needs the map's source COLMAP model with 3D points and its images (``map.json``'s ``source``), or the model and
 image folder given to the :class:`~.localizer.Localizer`; without them the finish is skipped with the reason.
@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import shutil
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -71,6 +72,49 @@ def associate_points3D(keypoints: np.ndarray, image: pycolmap.Image, tolerance: 
     close = distance <= tolerance
     ids[close] = point_ids[nearest[close]]
     return ids
+
+
+# "guided" matching's least cosine similarity per extractor where the conf leaves it open (RedKitchen / castle /
+# herzjesu: 0.7 for RootSIFT; the demo and DISK: 0.5)
+GUIDED_SIMILARITY: dict[str, float] = {"sift": 0.7, "disk": 0.5, "aliked": 0.5}
+
+
+def conf_digest(conf: str | dict[str, Any]) -> str:
+    """A short name for a feature conf: the folder of what a cache keeps per conf."""
+    return hashlib.blake2b(json.dumps(conf, sort_keys=True).encode(), digest_size=8).hexdigest()
+
+
+def triangulated_reference(source_model: str | Path, image_dir: str | Path, folder: str | Path,
+                           conf: str | dict[str, Any]) -> tuple[Path, bool]:
+    """The COLMAP model of the finish for features of ``conf``: the poses of ``source_model`` triangulated with
+    them (:mod:`data_tools.triangulation`: pairs from the poses, the matches the poses confirm, COLMAP's point
+    triangulation with the poses fixed; hloc's reference build), so that every photo keypoint the finish extracts
+    with ``conf`` that observes a point is one of the model's observations. Kept in ``folder/<conf digest>/`` with
+    the version of the source model it was made from (``source.json``), and made again when that model changes.
+    Returns (its folder, whether it was made by this call).
+
+    Raises:
+        InputError: the source model or its images cannot be triangulated (missing, no poses, unreadable).
+    """
+    from data_tools import triangulation  # the map-time tools, loaded only to make a reference
+
+    source_model, out = Path(source_model), Path(folder) / conf_digest(conf)
+    if not source_model.is_dir():
+        raise InputError("the map's source COLMAP model is missing", source_model)
+    files = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in source_model.iterdir() if f.is_file())
+    version = json.dumps({"source": str(source_model.resolve()), "files": files, "conf": conf}, sort_keys=True)
+    stamp = out / "source.json"
+    if stamp.is_file() and stamp.read_text() == version and (out / "points3D.bin").is_file():
+        return out, False
+    logger.info(f"photo finish: triangulating the mapping photos' poses with {conf} into {out}")
+    partial = out.with_name(out.name + ".partial")  # an interrupted run leaves no half model behind `out`
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    triangulation.main(source_model, image_dir, partial, conf=conf)  # writes the model there
+    atomic_write(partial / "source.json", version)
+    shutil.rmtree(out, ignore_errors=True)
+    partial.rename(out)
+    return out, True
 
 
 def extraction_size(width: int, height: int, conf: str | dict[str, Any]) -> tuple[int, int]:
@@ -191,7 +235,7 @@ class ReferencePhotos:
         has one entry per conf, which a replaced photo overwrites."""
         if self.cache_dir is None:
             return None
-        return self.cache_dir / hashlib.blake2b(json.dumps(conf, sort_keys=True).encode(), digest_size=8).hexdigest()
+        return self.cache_dir / conf_digest(conf)
 
     def _extract(self, image: pycolmap.Image, conf: str | dict[str, Any]) -> Features:
         """The photo's features from the disk cache when its entry was made from this file with these weights,
@@ -252,10 +296,10 @@ def photo_correspondences(photos: ReferencePhotos, query_features: Features, cho
     pairs: dict[tuple[int, int], np.ndarray] = {}
     num_matches = 0
     for image in chosen:
-        ref = photos.features(image, conf.features, conf.photo_association_px)
+        ref = photos.features(image, conf.finish_features, conf.photo_association_px)
         if conf.photo_points_only:
             ref = ref.with_points()
-        matches, _ = match_features(query_features, ref.features, conf.features)
+        matches, _ = match_features(query_features, ref.features, conf.finish_features)
         num_matches += len(matches)
         for q, r in matches[ref.point3D_ids[matches[:, 1]] >= 0].tolist():
             pairs.setdefault((q, int(ref.point3D_ids[r])), ref.points3D[r])
@@ -269,11 +313,12 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     """The query's 2D-3D matches through the ``chosen`` photos, guided by a pose: each 3D point that a photo
     keypoint observes is projected into the query with ``cam_from_world`` [4, 4] and ``camera`` (the query's, any
     model) and takes, among the query keypoints within ``window_px`` of it, the one whose descriptor is most
-    similar to that photo keypoint's, if at least ``conf.photo_guided_similarity`` (cosine); each query keypoint
-    keeps its most similar point. A pose from the render rounds is right to a few pixels, so a small window
-    replaces the matcher's attention over every keypoint pair (milliseconds instead of a network pass per photo).
+    similar to that photo keypoint's, if at least ``conf.photo_guided_similarity`` (cosine; None: the
+    extractor's :data:`GUIDED_SIMILARITY`); each query keypoint keeps its most similar point. A pose from the
+    render rounds is right to a few pixels, so a small window replaces the matcher's attention over every keypoint
+    pair (milliseconds instead of a network pass per photo).
     Returns (points2D [M, 2], points3D [M, 3], candidate pairs within the window)."""
-    refs = [photos.features(image, conf.features, conf.photo_association_px).with_points() for image in chosen]
+    refs = [photos.features(image, conf.finish_features, conf.photo_association_px).with_points() for image in chosen]
     descriptors = np.concatenate([ref.features.descriptors for ref in refs])
     xyz = np.concatenate([ref.points3D for ref in refs])
     if not len(xyz) or not len(query_features):
@@ -293,7 +338,10 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     best = np.argmax(similarity, axis=1)
     rows = np.arange(len(best))
     score, keypoint = similarity[rows, best], nearest[rows, best]
-    ok = score >= conf.photo_guided_similarity
+    least = conf.photo_guided_similarity
+    if least is None:
+        least = GUIDED_SIMILARITY[resolve_conf(conf.finish_features)["extractor"]["name"]]
+    ok = score >= least
     # each query keypoint keeps its most similar point
     order = np.argsort(-score[ok], kind="stable")
     keypoint, points3D = keypoint[ok][order], xyz[ok][order]
@@ -306,7 +354,7 @@ def query_features_for_photos(frame: Frame, conf: LocalizerConf) -> Features:
     extracted from it (``conf.photo_query_features == "full"``), or the working frame's (``"working"``: those the
     render rounds matched, no second extraction) moved into its pixels through the pinhole cameras."""
     if conf.photo_query_features == "full" or frame.raw is frame:
-        return frame.raw.features(conf.features)
+        return frame.raw.features(conf.finish_features)
     working = frame.features(conf.feature_conf)
     rays = frame.camera.cam_from_img(working.keypoints.astype(np.float64))
     keypoints = frame.raw.camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], axis=1),

@@ -84,6 +84,8 @@ class SemanticRetriever:
             self.network, self.descriptors, self.empty, self._index, info = (
                 model.network, model.descriptors, model.empty, model.index, model.info)
             self.segmenter_conf, self.encoder_conf, self.max_side = info["segmenter"], info["encoder"], info["max_side"]
+            if self.encoder_conf["name"] == "disk" and "scale" not in self.encoder_conf:
+                self.encoder_conf = {**self.encoder_conf, "scale": 1.0}  # recorded without one: full resolution
             conf = make_retrieval_conf(info["configuration"])
         self.conf, self.info = conf, info
         self.segmenter, self.encoder = make_segmenter(self.segmenter_conf), make_encoder(self.encoder_conf)
