@@ -40,8 +40,8 @@ made by ``sgloc map`` and counted in the build seconds).
 ``--busy`` runs the sgloc rows a second time with a CPU-bound loop busy on one core (rows marked ``busy``).
 
     python -m benchmarks.localize [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
-        [--iterations N] [--max-queries N] [--modes pnp pnp+photos none] [--hloc [PATH]] [--no-baseline]
-        [--threads auto|N] [--busy]
+        [--iterations N] [--max-queries N] [--modes pnp pnp+photos pnp+photos-disk none ...] [--hloc [PATH]]
+        [--no-baseline] [--threads auto|N] [--busy]
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ from benchmarks import hloc_baseline
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import logger
 from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs
-from sgloc_colmap.localization import make_conf
+from sgloc_colmap.localization import PRESETS, make_conf
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -304,7 +304,7 @@ def main() -> None:
     parser.add_argument("--max-queries", type=int, help="evenly spaced queries per dataset (default: all)")
     parser.add_argument("--map-every", type=int, default=1, help="7scenes: map from every n-th of frames 0-395")
     parser.add_argument("--num-neighbors", type=int, default=10, help="pairs per image in known-pose triangulation")
-    parser.add_argument("--modes", nargs="+", choices=(*steps.REFINE_MODES, "pnp+photos"),
+    parser.add_argument("--modes", nargs="+", choices=tuple(PRESETS), help="localizer presets",
                         default=["pnp", "pnp+photos", "none"])
     parser.add_argument("--topk", type=int, default=5)
     parser.add_argument("--baseline-pairs", choices=("auto", "retrieval", "all"), default="auto")

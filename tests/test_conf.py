@@ -28,6 +28,20 @@ def test_every_stage_takes_a_preset_a_dict_or_an_instance():
     assert build_conf(DepthModelConf, None, {"stride": 4}, what="depth model").stride == 4
 
 
+def test_localizer_presets_match_by_sift_or_by_disk():
+    """The shipped presets: SIFT against the renders and the photos, thread pools sized to the free cores;
+    pnp+photos-disk matches by DISK + LightGlue and finishes through the source model as is."""
+    fast, disk = localizer_conf("pnp+photos"), localizer_conf("pnp+photos-disk")
+    assert (fast.features, fast.finish_features, fast.pnp_iterations, fast.num_threads) == ("sift", "sift", 2, "auto")
+    assert disk.features == disk.finish_features == "disk+lightglue" and disk.photo_features is None
+    assert (disk.photos, disk.accept_inliers, disk.pnp_iterations) == (3, 50, 4)
+    # the finish on the render rounds' keypoints needs their features
+    assert localizer_conf("pnp+photos-disk", photo_query_features="working").finish_features == "disk+lightglue"
+    assert localizer_conf("pnp+photos", photo_query_features="working").finish_features == "sift"
+    with pytest.raises(InputError, match="photo_query_features='working'"):
+        localizer_conf("pnp+photos", features="disk+lightglue", photo_query_features="working")
+
+
 @pytest.mark.parametrize("build, message", [
     (lambda: localizer_conf({"topk": "3"}), "localizer option 'topk' expects int, got '3'"),
     (lambda: localizer_conf({"filter": 1}), "'filter' expects bool"),

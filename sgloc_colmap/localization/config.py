@@ -171,6 +171,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pnp+icomma": {"refine": "pnp", "pnp_icomma_steps": 20},
     # the photo finish re-estimates the pose from the photos: two render rounds guide it as well as four
     "pnp+photos": {"refine": "pnp", "photos": 3, "pnp_iterations": 2},
+    # DISK + LightGlue against the renders and the photos (these through the source model as is: one triangulated
+    # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at 5-7x the time
+    "pnp+photos-disk": {"refine": "pnp", "photos": 3, "features": "disk+lightglue", "accept_inliers": 50,
+                        "photo_features": None},
     "icomma": {"refine": "icomma"},
     "none": {"refine": "none"},
     "coarse": {"refine": "none", "filter": False},  # retrieval's top-1 pose, no rendering at all
