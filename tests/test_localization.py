@@ -490,8 +490,7 @@ def test_photo_finish_model_is_triangulated_once_per_source_model(tmp_path, monk
     assert triangulated_reference(source, images, folder, "sift") == (first, True) and len(calls) == 3
     with pytest.raises(KeyboardInterrupt):
         triangulated_reference(source, images, folder, "broken")
-    assert sorted(p.name for p in folder.iterdir() if not p.name.endswith(".partial")) == sorted(
-        [first.name, other.name])
+    assert sorted(p.name for p in folder.iterdir()) == sorted([first.name, other.name])  # nothing half-made
     with pytest.raises(InputError, match="source COLMAP model is missing"):
         triangulated_reference(tmp_path / "nowhere", images, folder, "sift")
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import os
 import shutil
 import time
 from collections import OrderedDict
@@ -103,17 +104,26 @@ def triangulated_reference(source_model: str | Path, image_dir: str | Path, fold
         raise InputError("the map's source COLMAP model is missing", source_model)
     files = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in source_model.iterdir() if f.is_file())
     version = json.dumps({"source": str(source_model.resolve()), "files": files, "conf": conf}, sort_keys=True)
-    stamp = out / "source.json"
-    if stamp.is_file() and stamp.read_text() == version and (out / "points3D.bin").is_file():
+    def current() -> bool:
+        stamp = out / "source.json"
+        return stamp.is_file() and stamp.read_text() == version and (out / "points3D.bin").is_file()
+
+    if current():
         return out, False
     logger.info(f"photo finish: triangulating the mapping photos' poses with {conf} into {out}")
-    partial = out.with_name(out.name + ".partial")  # an interrupted run leaves no half model behind `out`
+    # built aside, one folder per process (batch workers may start it together), then moved in place: an
+    # interrupted run leaves no half model behind `out`, and a model another process finished first is kept
+    partial = out.with_name(f"{out.name}.partial-{os.getpid()}")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
-    triangulation.main(source_model, image_dir, partial, conf=conf)  # writes the model there
-    atomic_write(partial / "source.json", version)
-    shutil.rmtree(out, ignore_errors=True)
-    partial.rename(out)
+    try:
+        triangulation.main(source_model, image_dir, partial, conf=conf)  # writes the model there
+        atomic_write(partial / "source.json", version)
+        if not current():
+            shutil.rmtree(out, ignore_errors=True)
+            partial.rename(out)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
     return out, True
 
 
