@@ -104,6 +104,8 @@ class LocalizerConf:
     # of the query as given), one pass per window, each from the pose of the pass before
     photo_guided_similarity: float | None = None  # "guided": least cosine similarity of the descriptors (None:
     # the extractor's, photos.GUIDED_SIMILARITY: RootSIFT's are higher than DISK's for the same pair)
+    photo_guided_ratio: float = 0.9  # "guided": the best keypoint's descriptor distance at most this times the
+    # second best's in the window (Lowe's ratio: repeated structure puts look-alikes side by side; 1: off)
     photo_query_features: str = "full"  # "full": extracted from the query as given; "working": the render rounds'
     # (working resolution) moved into its pixels, no second extraction: faster, less accurate on queries larger
     # than the working resolution
@@ -150,6 +152,8 @@ class LocalizerConf:
         if self.num_threads is not None and self.num_threads != "auto" and not (
                 isinstance(self.num_threads, int) and self.num_threads >= 1):
             raise InputError(f"num_threads must be an int >= 1, 'auto' or None, got {self.num_threads!r}")
+        if not 0.0 < self.photo_guided_ratio <= 1.0:
+            raise InputError(f"photo_guided_ratio must be in (0, 1], got {self.photo_guided_ratio}")
         if not self.photo_guided_px or min(self.photo_guided_px) <= 0:
             raise InputError(f"photo_guided_px must be one or more windows > 0 px, got {self.photo_guided_px}")
         if self.photo_matching not in PHOTO_MATCHING or self.photo_query_features not in PHOTO_QUERY_FEATURES:

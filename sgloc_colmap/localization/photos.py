@@ -324,7 +324,8 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     keypoint observes is projected into the query with ``cam_from_world`` [4, 4] and ``camera`` (the query's, any
     model) and takes, among the query keypoints within ``window_px`` of it, the one whose descriptor is most
     similar to that photo keypoint's, if at least ``conf.photo_guided_similarity`` (cosine; None: the
-    extractor's :data:`GUIDED_SIMILARITY`); each query keypoint keeps its most similar point. A pose from the
+    extractor's :data:`GUIDED_SIMILARITY`) and clearly closer than the second most similar there (descriptor
+    distance ratio ``conf.photo_guided_ratio``); each query keypoint keeps its most similar point. A pose from the
     render rounds is right to a few pixels, so a small window replaces the matcher's attention over every keypoint
     pair (milliseconds instead of a network pass per photo).
     Returns (points2D [M, 2], points3D [M, 3], candidate pairs within the window)."""
@@ -345,13 +346,16 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     padded = np.concatenate([query_features.descriptors, np.zeros((1, descriptors.shape[1]), np.float32)])
     similarity = np.einsum("pd,pkd->pk", descriptors, padded[nearest])
     similarity[~within] = -np.inf
-    best = np.argmax(similarity, axis=1)
-    rows = np.arange(len(best))
-    score, keypoint = similarity[rows, best], nearest[rows, best]
+    ranked = np.argsort(-similarity, axis=1)[:, :2]
+    rows = np.arange(len(ranked))
+    score, keypoint = similarity[rows, ranked[:, 0]], nearest[rows, ranked[:, 0]]
     least = conf.photo_guided_similarity
     if least is None:
         least = GUIDED_SIMILARITY[resolve_conf(conf.finish_features)["extractor"]["name"]]
-    ok = score >= least
+    # Lowe's ratio within the window, on descriptor distances (unit vectors: d^2 = 2 - 2 cos); no second: passes
+    second = np.maximum(similarity[rows, ranked[:, 1]], -1.0)
+    distinct = np.sqrt(np.maximum(2 - 2 * score, 0)) <= conf.photo_guided_ratio * np.sqrt(2 - 2 * second)
+    ok = (score >= least) & distinct
     # each query keypoint keeps its most similar point
     order = np.argsort(-score[ok], kind="stable")
     keypoint, points3D = keypoint[ok][order], xyz[ok][order]
