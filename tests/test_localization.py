@@ -461,6 +461,35 @@ def test_guided_photo_finish_matches_without_the_matcher(room_map, splat_map, tm
     assert ((2 * WIDTH, 2 * HEIGHT) in extracted) == (query_features == "full")
 
 
+def test_guided_matching_skips_look_alikes_within_the_window():
+    """A photo's 3D point projected between two query keypoints of almost the same descriptor takes neither (Lowe's
+    ratio within the window); one clearly closer is taken; with the ratio off (1.0), the more similar look-alike is."""
+    from sgloc_colmap.features import Features
+    from sgloc_colmap.localization.photos import PhotoFeatures, guided_correspondences
+
+    rng = np.random.default_rng(0)
+    unit = lambda v: (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)  # noqa: E731
+    a, b, c = unit(rng.normal(size=(3, 128)))
+    look_alikes = [unit(a + 0.03 * b), unit(a + 0.03 * c)]  # as far from a as each other
+    query = Features(np.array([[40.0, 50.0], [44.0, 50.0], [140.0, 50.0], [144.0, 50.0]], np.float32),
+                     np.ones(4, np.float32), np.stack([*look_alikes, b, unit(b + 2.0 * a)]), (200, 100))
+    cam = pycolmap.Camera(model="PINHOLE", width=200, height=100, params=[100.0, 100.0, 100.0, 50.0])
+    points3D = np.array([[(42.0 - 100) / 100, 0.0, 1.0], [(142.0 - 100) / 100, 0.0, 1.0]])  # at (42, 50), (142, 50)
+    ref = PhotoFeatures(Features(np.zeros((2, 2), np.float32), np.ones(2, np.float32), np.stack([a, b]), (200, 100)),
+                        np.array([0, 1]), points3D)
+
+    class Photos:
+        def features(self, image, conf, tolerance):
+            return ref
+
+    for ratio, expected in ((0.9, [[140.0, 50.0]]), (1.0, [[40.0, 50.0], [140.0, 50.0]])):
+        conf = make_conf({"photo_guided_ratio": ratio})
+        points2D, matched, _ = guided_correspondences(Photos(), query, [None], np.eye(4), cam, 6.0, conf)
+        np.testing.assert_allclose(sorted(points2D.tolist()), expected)
+    with pytest.raises(InputError, match="photo_guided_ratio"):
+        make_conf({"photo_guided_ratio": 0.0})
+
+
 def test_photo_finish_model_is_triangulated_once_per_source_model(tmp_path, monkeypatch):
     """The finish's own model (its features' triangulation of the source poses) is made once per source model and
     feature conf, made again when the source model changes, and an interrupted run leaves no model behind."""
