@@ -28,8 +28,11 @@ When no candidate could be refined against the renders, the same step from the b
 ``conf.photo_fallbacks``) is what hloc does with retrieved images; its pose is accepted with
 ``conf.photo_fallback_inliers`` inliers.
 
-It needs the map's source COLMAP model with 3D points and its images (``map.json``'s ``source``), or the model and
-image folder given to the :class:`~.localizer.Localizer`; without them the finish is skipped with the reason.
+Its 3D points: the map's own triangulation of its source model's poses with ``conf.photo_features``
+(:func:`triangulated_reference`), or the model given to the :class:`~.localizer.Localizer` as is, or, with
+``photo_features=None``, the source model's own points (one triangulated with ``conf.features``). It needs the
+source model and its images (``map.json``'s ``source``, or those given); without them the finish is skipped with
+the reason.
 Pixel convention: COLMAP (top-left pixel centre at (0.5, 0.5)), full-resolution pixels of each image.
 """
 
@@ -104,6 +107,7 @@ def triangulated_reference(source_model: str | Path, image_dir: str | Path, fold
         raise InputError("the map's source COLMAP model is missing", source_model)
     files = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in source_model.iterdir() if f.is_file())
     version = json.dumps({"source": str(source_model.resolve()), "files": files, "conf": conf}, sort_keys=True)
+
     def current() -> bool:
         stamp = out / "source.json"
         return stamp.is_file() and stamp.read_text() == version and (out / "points3D.bin").is_file()

@@ -118,11 +118,11 @@ class DiskEncoder:
     def __call__(self, image: np.ndarray, labels: np.ndarray, num_segments: int) -> tuple[np.ndarray, np.ndarray]:
         height, width = labels.shape
         size = (max(round(width * self.conf["scale"]), 1), max(round(height * self.conf["scale"]), 1))
-        small = image if size == (width, height) else cv2.resize(np.ascontiguousarray(image, np.float32), size,
-                                                                  interpolation=cv2.INTER_AREA)
+        small, small_labels = image, labels
+        if size != (width, height):  # the colour statistics below keep the full-size image and labels
+            small = cv2.resize(np.ascontiguousarray(image, np.float32), size, interpolation=cv2.INTER_AREA)
+            small_labels = cv2.resize(labels.astype(np.int32), size, interpolation=cv2.INTER_NEAREST)
         dense = dense_disk(small)
-        small_labels = labels if size == (width, height) else cv2.resize(labels.astype(np.int32), size,
-                                                                         interpolation=cv2.INTER_NEAREST)
         pooled = segment_means(dense, small_labels, num_segments)
         pooled /= np.maximum(np.linalg.norm(pooled, axis=1, keepdims=True), 1e-8)
         global_feature = dense.reshape(-1, dense.shape[-1]).mean(0)
