@@ -34,7 +34,7 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     fast, disk = localizer_conf("pnp+photos"), localizer_conf("pnp+photos-disk")
     assert (fast.features, fast.finish_features, fast.pnp_iterations, fast.num_threads) == ("sift", "sift", 2, "auto")
     assert disk.features == disk.finish_features == "disk+lightglue" and disk.photo_features is None
-    assert (disk.photos, disk.accept_inliers, disk.pnp_iterations) == (3, 50, 4)
+    assert (disk.photos, disk.accept_inliers, disk.pnp_iterations) == (3, 50, 3)
     # the finish on the render rounds' keypoints needs their features
     assert localizer_conf("pnp+photos-disk", photo_query_features="working").finish_features == "disk+lightglue"
     assert localizer_conf("pnp+photos", photo_query_features="working").finish_features == "sift"

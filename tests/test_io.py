@@ -192,6 +192,13 @@ def test_undistortion_to_pinhole():
     # The same 3D ray lands where each camera model says it does.
     ray = np.array([[0.2, -0.1, 1.0]])
     assert np.all(np.isfinite(pinhole.img_from_cam(ray)))
+    # COLMAP's undistorter samples the same points (it rounds to 8 bits: half a level apart at most)
+    pixels = np.round(image * 255).astype(np.uint8)
+    bitmap, colmap_pinhole = pycolmap.undistort_image(pycolmap.UndistortCameraOptions(),
+                                                      pycolmap.Bitmap.from_array(pixels), camera)
+    assert np.allclose(colmap_pinhole.params, pinhole.params)
+    assert np.abs(undistort_image(pixels / np.float32(255), camera)[0] * 255 - bitmap.to_array()).max() <= 0.51
+    assert np.abs(undistort_image(pixels, camera)[0].astype(int) - bitmap.to_array()).max() <= 1  # uint8 in, out
 
 
 def test_real_model_loads():

@@ -196,14 +196,14 @@ def test_extract_instances_attributes() -> None:
 def test_disk_encoder_pools_a_downscaled_pass() -> None:
     """``scale``: the dense pass runs on the downscaled image and each segment's mean is taken at that size, the
     colour statistics at full size; the pooled descriptors stay those of the full-resolution pass to within a few
-    degrees, at a quarter of the network's pixels (0.5)."""
+    degrees, at an eighth of the network's pixels (0.35)."""
     rng = np.random.default_rng(3)
-    image = cv2.resize(rng.random((24, 32, 3), dtype=np.float32), (128, 96), interpolation=cv2.INTER_CUBIC)
-    labels = np.repeat(np.repeat(np.arange(4).reshape(2, 2), 48, axis=0), 64, axis=1)
+    image = cv2.resize(rng.random((24, 32, 3), dtype=np.float32), (256, 192), interpolation=cv2.INTER_CUBIC)
+    labels = np.repeat(np.repeat(np.arange(4).reshape(2, 2), 96, axis=0), 128, axis=1)
     labels[:8] = -1
     full, full_global = make_encoder({"name": "disk", "scale": 1.0})(image, labels, 4)
     half, half_global = make_encoder("disk")(image, labels, 4)
-    assert make_encoder("disk").conf["scale"] == 0.5 and full.shape == half.shape == (4, 128 + 11)
+    assert make_encoder("disk").conf["scale"] == 0.35 and full.shape == half.shape == (4, 128 + 11)
     np.testing.assert_array_equal(full[:, 128:], half[:, 128:])  # colour statistics: full resolution both
     cosines = (full[:, :128] * half[:, :128]).sum(1)
     assert cosines.min() > 0.9 and float(full_global @ half_global) > 0.9

@@ -25,6 +25,8 @@ from sgloc_colmap.segmentation import (
 )
 from sgloc_colmap.segmentation.regions import merge_regions, relabel_sequential
 
+from .conftest import shared_dataset
+
 
 def blocks_image(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """96x128 image of four flat-coloured blocks with mild noise, and its GT block ids 1..4."""
@@ -51,6 +53,37 @@ def test_segmenter_labels(name):
     assert labels.min() >= 0 and set(np.unique(labels)) == set(range(k))  # 0..K-1, every pixel labelled
     assert np.array_equal(labels, segmenter(image.copy()))  # deterministic
     assert matched_miou(labels + 1, gt) > 0.9  # the blocks come out as segments
+
+
+def test_felzenszwalb_gives_scikit_images_labels():
+    from skimage.segmentation import felzenszwalb as reference
+
+    from sgloc_colmap.segmentation.graph import felzenszwalb
+
+    rng = np.random.default_rng(0)
+    images = [
+        blocks_image()[0],
+        np.round(rng.random((40, 52, 3)) * 3) / 3,  # few distinct colours: many tied edge weights
+        np.zeros((9, 7, 3)),  # every weight tied
+        rng.random((1, 20, 3)), rng.random((17, 1, 3)),  # no edges of some kinds
+        rng.random((30, 20)),  # one channel
+    ]
+    for image in images:
+        for scale, sigma, min_size in [(100.0, 0.8, 50), (5.0, 0.0, 1), (300.0, 2.0, 10)]:
+            expected = reference(image, scale=scale, sigma=sigma, min_size=min_size,
+                                 channel_axis=-1 if image.ndim == 3 else None)
+            assert np.array_equal(felzenszwalb(image, scale, sigma, min_size), expected), (image.shape, scale)
+
+
+def test_felzenszwalb_gives_scikit_images_labels_on_a_photo():
+    from skimage.segmentation import felzenszwalb as reference
+
+    from sgloc_colmap.segmentation.graph import felzenszwalb
+
+    photo = read_image(shared_dataset("castle_p19") / "images" / "0000.jpg")
+    photo = cv2.resize(photo, (384, 256), interpolation=cv2.INTER_AREA)
+    expected = reference(photo, scale=100.0, sigma=0.8, min_size=50)
+    assert expected.max() > 50 and np.array_equal(felzenszwalb(photo, 100.0, 0.8, 50), expected)
 
 
 def test_segmenter_resizes_large_images_and_checks_input():

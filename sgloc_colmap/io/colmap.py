@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
@@ -109,8 +111,25 @@ def pinhole_camera(camera: pycolmap.Camera) -> pycolmap.Camera:
     return undistorted
 
 
+@functools.lru_cache(maxsize=8)
+def _undistortion(model: str, width: int, height: int, params: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV remap tables (pixel-centred): where each pixel of the PINHOLE camera samples ``camera``'s image.
+
+    COLMAP's undistorter samples each pinhole pixel centre's ray in the distorted image; the tables are that
+    sampling computed once per camera, so that a stream of queries of one camera pays a remap only.
+    """
+    camera = pycolmap.Camera(model=model, width=width, height=height, params=list(params))
+    pinhole = pinhole_camera(camera)
+    x, y = np.meshgrid(np.arange(pinhole.width) + 0.5, np.arange(pinhole.height) + 0.5)
+    rays = pinhole.cam_from_img(np.stack([x.ravel(), y.ravel()], 1))
+    distorted = camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], 1), check_cheirality=False)
+    table = (distorted - 0.5).astype(np.float32).reshape(pinhole.height, pinhole.width, 2)
+    return np.ascontiguousarray(table[..., 0]), np.ascontiguousarray(table[..., 1])
+
+
 def undistort_image(image: np.ndarray, camera: pycolmap.Camera) -> tuple[np.ndarray, pycolmap.Camera]:
-    """Undistort an image of ``camera`` to its PINHOLE camera.
+    """Undistort an image of ``camera`` to its PINHOLE camera (COLMAP's undistorter: the camera of
+    :func:`pinhole_camera`, bilinear sampling, black outside the image).
 
     Args:
         image: HxWx3 uint8 or float32 in [0, 1], of size camera.height x camera.width.
@@ -121,13 +140,8 @@ def undistort_image(image: np.ndarray, camera: pycolmap.Camera) -> tuple[np.ndar
         raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but its camera is {camera.width}x{camera.height}")
     if is_pinhole(camera):
         return image, pinhole_camera(camera)
-    as_float = image.dtype != np.uint8
-    pixels = np.round(np.clip(image, 0, 1) * 255).astype(np.uint8) if as_float else image
-    bitmap = pycolmap.Bitmap.from_array(np.ascontiguousarray(pixels))
-    undistorted, pinhole = pycolmap.undistort_image(pycolmap.UndistortCameraOptions(), bitmap, camera)
-    out = undistorted.to_array()
-    pinhole.camera_id = camera.camera_id
-    return (out.astype(np.float32) / 255.0 if as_float else out), pinhole
+    map_x, map_y = _undistortion(camera.model.name, camera.width, camera.height, tuple(camera.params))
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), pinhole_camera(camera)
 
 
 def registered_images(reconstruction: pycolmap.Reconstruction) -> list[pycolmap.Image]:

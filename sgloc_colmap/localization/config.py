@@ -66,7 +66,8 @@ class LocalizerConf:
     accept_psnr_gain: float = 0.0  # ... and its refined render beats its coarse render by at least this (dB)
     min_inliers: int = 12  # a PnP pose with fewer inliers is a failure
     # PnP refinement (see :mod:`.pnp`)
-    pnp_iterations: int = 4  # render -> match (or track) -> lift -> PnP rounds, each from the new pose
+    pnp_iterations: int = 3  # render -> match (or track) -> lift -> PnP rounds, each from the new pose (a fourth
+    # moves RedKitchen's median by less than its query-to-query spread)
     pnp_max_error: float = 3.0  # RANSAC threshold, pixels of the working resolution
     max_match_rounds: int = 2  # matcher rounds allowed before one reaches min_inliers
     pnp_track: bool = True  # rounds after the first track render corners by Lucas-Kanade instead of matching

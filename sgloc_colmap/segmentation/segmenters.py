@@ -5,9 +5,9 @@ pixels no segment covers. Labels of different images are unrelated: ``associate_
 agree across views.
 
 Presets (``confs``); a dict conf names a preset with ``"name"`` and overrides its entries:
-- ``"felzenszwalb"`` (default, no weights): Felzenszwalb-Huttenlocher graph over-segmentation, then greedy
-  region merging on a region adjacency graph (mean CIELAB colour distance + boundary gradient strength),
-  then small segments join their most similar neighbour.
+- ``"felzenszwalb"`` (default, no weights): Felzenszwalb-Huttenlocher graph over-segmentation (scikit-image's
+  labels, :mod:`.graph`), then greedy region merging on a region adjacency graph (mean CIELAB colour distance +
+  boundary gradient strength), then small segments join their most similar neighbour.
 - ``"slic"``: the same merging on SLIC superpixels.
 - ``"sam"``: segment-anything's automatic mask generator, for a user-supplied checkpoint
   (``{"name": "sam", "checkpoint": PATH, "model_type": "vit_b"}``; optional extra ``sgloc_colmap[sam]``).
@@ -22,9 +22,10 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 from skimage.color import rgb2lab
-from skimage.segmentation import felzenszwalb, slic
+from skimage.segmentation import slic
 
 from ..errors import InputError, user_checkpoint
+from .graph import felzenszwalb
 from .regions import merge_regions, relabel_sequential
 
 DEFAULT_SEGMENTER = "felzenszwalb"
