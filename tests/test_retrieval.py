@@ -37,6 +37,7 @@ from sgloc_colmap.retrieval.encoders import segment_means
 from sgloc_colmap.retrieval.instances2d import select_segments
 from sgloc_colmap.retrieval.storage import RETRIEVAL_DIR
 from sgloc_colmap.retrieval.train import training_targets
+from sgloc_colmap.segmentation import make_segmenter
 from sgloc_colmap.submaps import MapView, Submap, SubmapInstance, build_submaps, load_submaps
 
 from .scenes.corridor import FOCAL, HEIGHT, WIDTH, camera_pose, corridor, make_map, splat_image
@@ -191,6 +192,33 @@ def test_extract_instances_attributes() -> None:
     assert (instances.labels == -1).sum() == 1
     kept = select_segments(labels, min_area=0.0, max_instances=2)
     assert sorted(np.unique(kept).tolist()) == [-1, 0, 1]  # the two largest
+
+
+def test_dense_pass_beside_the_segmentation_gives_the_same_instances() -> None:
+    """With more than one torch thread the DISK pass runs while the image is segmented; the instances are those of
+    the one-after-the-other order, and a segmenter's error still reaches the caller."""
+    rng = np.random.default_rng(1)
+    image = cv2.resize(rng.random((12, 16, 3), dtype=np.float32), (128, 96), interpolation=cv2.INTER_CUBIC)
+    camera = pycolmap.Camera(model="PINHOLE", width=128, height=96, params=[100.0, 100.0, 64.0, 48.0])
+    segmenter, encoder = make_segmenter("felzenszwalb"), make_encoder("disk")
+    threads = torch.get_num_threads()
+    try:
+        results = []
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            timings: dict[str, float] = {}
+            results.append(extract_instances(image, camera, segmenter, encoder, timings=timings))
+            assert set(timings) == {"segment", "encode"}
+        for field in ("labels", "features", "mean_color", "uv", "size", "global_feature"):
+            np.testing.assert_array_equal(getattr(results[0], field), getattr(results[1], field))
+
+        def broken(_):
+            raise InputError("no segments for you")
+
+        with pytest.raises(InputError, match="no segments"):
+            extract_instances(image, camera, broken, encoder)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_disk_encoder_pools_a_downscaled_pass() -> None:

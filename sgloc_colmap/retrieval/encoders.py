@@ -40,7 +40,12 @@ HUE_BINS = 8
 
 
 class InstanceEncoder(Protocol):
-    """Callable: (image HxWx3, labels HxW, num_segments K) -> (features [K, dim], global [global_dim])."""
+    """Callable: (image HxWx3, labels HxW, num_segments K) -> (features [K, dim], global [global_dim]).
+
+    An encoder whose costly part does not need the labels (a network's dense pass) also has ``dense(image)``,
+    whose result ``__call__`` takes as ``dense=``: :func:`.instances2d.extract_instances` runs it while the image
+    is being segmented.
+    """
 
     conf: dict[str, Any]
     dim: int
@@ -115,14 +120,27 @@ class DiskEncoder:
     def __init__(self, conf: dict[str, Any]):
         self.conf = conf
 
-    def __call__(self, image: np.ndarray, labels: np.ndarray, num_segments: int) -> tuple[np.ndarray, np.ndarray]:
+    def _size(self, height: int, width: int) -> tuple[int, int]:
+        return max(round(width * self.conf["scale"]), 1), max(round(height * self.conf["scale"]), 1)
+
+    def dense(self, image: np.ndarray) -> np.ndarray:
+        """The [h, w, 128] descriptor map of ``image`` downscaled by ``scale`` (needs no labels)."""
+        height, width = image.shape[:2]
+        size = self._size(height, width)
+        if size != (width, height):
+            image = cv2.resize(np.ascontiguousarray(image, np.float32), size, interpolation=cv2.INTER_AREA)
+        return dense_disk(image)
+
+    def __call__(self, image: np.ndarray, labels: np.ndarray, num_segments: int,
+                 dense: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``dense``: :meth:`dense` of ``image``, when already computed."""
         height, width = labels.shape
-        size = (max(round(width * self.conf["scale"]), 1), max(round(height * self.conf["scale"]), 1))
-        small, small_labels = image, labels
-        if size != (width, height):  # the colour statistics below keep the full-size image and labels
-            small = cv2.resize(np.ascontiguousarray(image, np.float32), size, interpolation=cv2.INTER_AREA)
+        size = self._size(height, width)
+        if dense is None:
+            dense = self.dense(image)
+        small_labels = labels  # the colour statistics below keep the full-size image and labels
+        if size != (width, height):
             small_labels = cv2.resize(labels.astype(np.int32), size, interpolation=cv2.INTER_NEAREST)
-        dense = dense_disk(small)
         pooled = segment_means(dense, small_labels, num_segments)
         pooled /= np.maximum(np.linalg.norm(pooled, axis=1, keepdims=True), 1e-8)
         global_feature = dense.reshape(-1, dense.shape[-1]).mean(0)

@@ -8,14 +8,18 @@ of the submaps' instances whatever the query's intrinsics.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
+import torch
 
 from ..io import intrinsics_matrix, is_pinhole, resize_image, scaled_size, undistort_image
 from ..segmentation import Segmenter
 from .encoders import InstanceEncoder, segment_means
+
+_BESIDE = ThreadPoolExecutor(1, thread_name_prefix="sgloc-dense-pass")  # an encoder's dense pass, see extract_instances
 
 
 @dataclass
@@ -79,14 +83,24 @@ def extract_instances(image: np.ndarray, camera: pycolmap.Camera, segmenter: Seg
         image: HxWx3 float32 in [0, 1]; camera: its PINHOLE / SIMPLE_PINHOLE camera (see :func:`prepare_image`).
         min_area: smallest instance, as a fraction of the image area.
         max_instances: at most this many instances (the largest).
-        timings: receives the seconds of "segment" and "encode" when given.
+        timings: receives the seconds of "segment" and "encode" when given (with an encoder's ``dense`` pass run
+            beside the segmentation, on more than one torch thread: "encode" is what is left of it after the
+            segmentation, with the pooling).
     """
     height, width = image.shape[:2]
     start = time.perf_counter()
-    labels = select_segments(segmenter(image), min_area, max_instances)
-    segmented = time.perf_counter()
+    future = None
+    if hasattr(encoder, "dense") and torch.get_num_threads() > 1:
+        # the network's pass (torch, which releases the GIL) beside the segmentation (numba without the GIL,
+        # numpy) when there is more than one core to run them on
+        future = _BESIDE.submit(encoder.dense, image)
+    try:
+        labels = select_segments(segmenter(image), min_area, max_instances)
+    finally:
+        segmented = time.perf_counter()
+        dense = None if future is None else future.result()
     k = int(labels.max()) + 1
-    features, global_feature = encoder(image, labels, k)
+    features, global_feature = encoder(image, labels, k) if dense is None else encoder(image, labels, k, dense=dense)
     if timings is not None:
         timings["segment"], timings["encode"] = segmented - start, time.perf_counter() - segmented
     rows, cols = np.mgrid[0:height, 0:width]
