@@ -221,6 +221,27 @@ def test_dense_pass_beside_the_segmentation_gives_the_same_instances() -> None:
         torch.set_num_threads(threads)
 
 
+def _dense_pass_in_a_forked_child(queue) -> None:
+    from sgloc_colmap.retrieval.instances2d import _beside_pool
+
+    queue.put(_beside_pool().submit(lambda: "ran").result(timeout=20))
+
+
+def test_dense_pass_thread_works_in_a_forked_child() -> None:
+    """A thread pool inherited through fork has no live thread: the child must get its own."""
+    import multiprocessing
+
+    from sgloc_colmap.retrieval.instances2d import _beside_pool
+
+    assert _beside_pool().submit(lambda: 1).result() == 1  # the parent's thread is running
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_dense_pass_in_a_forked_child, args=(queue,))
+    child.start()
+    child.join(30)
+    assert child.exitcode == 0 and queue.get(timeout=1) == "ran"
+
+
 def test_disk_encoder_pools_a_downscaled_pass() -> None:
     """``scale``: the dense pass runs on the downscaled image and each segment's mean is taken at that size, the
     colour statistics at full size; the pooled descriptors stay those of the full-resolution pass to within a few

@@ -7,6 +7,7 @@ of the submaps' instances whatever the query's intrinsics.
 
 from __future__ import annotations
 
+import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -19,7 +20,16 @@ from ..io import intrinsics_matrix, is_pinhole, resize_image, scaled_size, undis
 from ..segmentation import Segmenter
 from .encoders import InstanceEncoder, segment_means
 
-_BESIDE = ThreadPoolExecutor(1, thread_name_prefix="sgloc-dense-pass")  # an encoder's dense pass, see extract_instances
+_beside: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _beside_pool() -> ThreadPoolExecutor:
+    """The thread for an encoder's dense pass (:func:`extract_instances`), one per process: a pool inherited
+    through fork has no live thread and would never run what is submitted to it."""
+    global _beside
+    if _beside is None or _beside[0] != os.getpid():
+        _beside = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="sgloc-dense-pass"))
+    return _beside[1]
 
 
 @dataclass
@@ -93,7 +103,7 @@ def extract_instances(image: np.ndarray, camera: pycolmap.Camera, segmenter: Seg
     if hasattr(encoder, "dense") and torch.get_num_threads() > 1:
         # the network's pass (torch, which releases the GIL) beside the segmentation (numba without the GIL,
         # numpy) when there is more than one core to run them on
-        future = _BESIDE.submit(encoder.dense, image)
+        future = _beside_pool().submit(encoder.dense, image)
     try:
         labels = select_segments(segmenter(image), min_area, max_instances)
     finally:

@@ -7,8 +7,7 @@ included), the ``min_size`` pass, labels numbered by each segment's first pixel 
 computed in the same order of operations and sorted by the same call, so even tied weights come out in the same
 order and the labels are identical. What it saves is memory traffic: scikit-image materialises every edge's pixel
 pair and gathers them in sorted order (about half its time at 384x288); here an edge's pixels follow from its
-index. Segmentation runs on every query and every mapping image, where this was the largest cost after the
-networks.
+index. Segmentation runs on every query and on every mapping image.
 """
 
 from __future__ import annotations
