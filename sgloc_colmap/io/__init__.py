@@ -1,6 +1,6 @@
 """COLMAP models, cameras, images and hloc file formats: the package's boundary with files."""
 
-from .cache import read_entry, write_entry
+from .cache import folder_stamp, read_entry, write_entry
 from .colmap import (
     camera_problem,
     intrinsics_matrix,
@@ -42,8 +42,8 @@ from .poses import (
 
 __all__ = [
     "as_rigid", "atomic_write", "camera_center", "camera_problem", "check_hloc_entries", "check_writable",
-    "format_camera", "intrinsics_matrix", "is_pinhole", "load_image", "load_reconstruction", "logs_path_for",
-    "matrix_from_rigid", "owned_by_this_run", "parse_image_list",
+    "folder_stamp", "format_camera", "intrinsics_matrix", "is_pinhole", "load_image", "load_reconstruction",
+    "logs_path_for", "matrix_from_rigid", "owned_by_this_run", "parse_image_list",
     "parse_image_lists", "parse_poses", "parse_retrieval", "pinhole_camera", "qvec_tvec_from_rigid",
     "read_entry", "read_image", "read_keypoints", "read_logs", "read_matches", "registered_images", "resize_image",
     "rigid_from_matrix", "rigid_from_qvec_tvec", "scaled_size", "undistort_image", "validate_project", "write_image",

@@ -14,6 +14,12 @@ from .. import logger
 from .hloc_files import atomic_write
 
 
+def folder_stamp(folder: str | Path) -> list[tuple[str, int, int]]:
+    """(name, size, modification time in ns) of each file directly in ``folder``, sorted by name: what a cache
+    made from the folder's files is versioned by (a replaced file changes its size or time)."""
+    return sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in Path(folder).iterdir() if f.is_file())
+
+
 def read_entry(path: str | Path, version: str) -> dict[str, np.ndarray] | None:
     """The arrays of the entry at ``path`` when it was made for ``version``; None when it is missing, stale or
     damaged (then made again by the caller)."""

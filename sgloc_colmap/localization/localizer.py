@@ -97,12 +97,18 @@ class Localizer:
         try:
             cache = self.map_dir / PHOTOS_CACHE if self.conf.photo_disk_cache else None
             model, image_dir = self.source
-            if model is None and self.conf.photo_features is not None:
+            if self.triangulates_photo_reference:
                 model, _ = self.photo_reference()
             return ReferencePhotos.from_source(self.map.info, names, model, image_dir, cache_dir=cache)
         except InputError as e:
             logger.warning(f"localize: no photo finish ({e})")
             return str(e)
+
+    @property
+    def triangulates_photo_reference(self) -> bool:
+        """Whether the finish's 3D points are the map's own triangulation (:meth:`photo_reference`): no
+        ``source_model`` was given and ``conf.photo_features`` names the finish's features."""
+        return self.source[0] is None and self.conf.photo_features is not None
 
     def photo_reference(self) -> tuple[Path, bool]:
         """The photo finish's COLMAP model where no ``source_model`` is given and ``conf.photo_features`` names
@@ -162,7 +168,7 @@ class Localizer:
         there says how many and how long it took to extract them. Returns that record (``{"photos", "extracted",
         "seconds"}``, or ``{"skipped": why}`` where the map has no photos to finish with)."""
         start, triangulated = time.perf_counter(), False
-        if self.source[0] is None and self.conf.photo_features is not None:
+        if self.triangulates_photo_reference:
             try:  # timed here rather than inside the first use of reference_photos
                 _, triangulated = self.photo_reference()
             except InputError:

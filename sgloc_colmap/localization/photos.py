@@ -57,7 +57,16 @@ from scipy.spatial import cKDTree
 from .. import logger
 from ..errors import InputError
 from ..features import Features, extract, match_features, resolve_conf, weights_version
-from ..io import atomic_write, load_image, load_reconstruction, matrix_from_rigid, read_entry, scaled_size, write_entry
+from ..io import (
+    atomic_write,
+    folder_stamp,
+    load_image,
+    load_reconstruction,
+    matrix_from_rigid,
+    read_entry,
+    scaled_size,
+    write_entry,
+)
 from .config import LocalizerConf
 from .frame import Frame
 from .geometry import pose_change
@@ -105,8 +114,8 @@ def triangulated_reference(source_model: str | Path, image_dir: str | Path, fold
     source_model, out = Path(source_model), Path(folder) / conf_digest(conf)
     if not source_model.is_dir():
         raise InputError("the map's source COLMAP model is missing", source_model)
-    files = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in source_model.iterdir() if f.is_file())
-    version = json.dumps({"source": str(source_model.resolve()), "files": files, "conf": conf}, sort_keys=True)
+    version = json.dumps({"source": str(source_model.resolve()), "files": folder_stamp(source_model), "conf": conf},
+                         sort_keys=True)
 
     def current() -> bool:
         stamp = out / "source.json"
