@@ -17,7 +17,7 @@ Scenes:
 Each map is built in a fresh process (``sgloc_colmap.mapping.main``), so peak memory is that run's own.
 
     python -m benchmarks.mapping [--scenes demo castle] [--preset cpu] [--every 3] [--demo-iterations 1000]
-                                 [--iterations N] [--work-dir DIR]
+                                 [--iterations N] [--set FIELD=VALUE ...] [--work-dir DIR]
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from sgloc_colmap.conf import parse_assignments
 
 ROOT = Path(__file__).resolve().parents[1]
 CASTLE = ROOT.parent / "shared" / "datasets" / "castle_p19"
@@ -104,7 +106,10 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=3, help="demo: map from every n-th training frame")
     parser.add_argument("--iterations", type=int, default=None, help="castle: override the preset's iterations")
     parser.add_argument("--demo-iterations", type=int, default=1000, help="demo: iterations (0: the preset's)")
+    parser.add_argument("--set", dest="assignments", action="append", metavar="FIELD=VALUE", default=[],
+                        help="override one MappingConf field on every scene, e.g. --set num_threads=2 (repeatable)")
     args = parser.parse_args()
+    overrides = parse_assignments(args.assignments)
     work = args.work_dir.resolve()
     work.mkdir(parents=True, exist_ok=True)
 
@@ -118,12 +123,13 @@ def main() -> None:
             run = {"max_side": 384, "iterations": args.iterations}
         map_dir = work / f"map_{scene}"
         info, wall = build_map({"colmap": str(model), "images": str(images), "out": str(map_dir),
-                                "preset": args.preset, "overwrite": True, **run})
+                                "preset": args.preset, "overwrite": True, **run, **overrides})
         miou = identity_miou(map_dir, images) if scene == "demo" else None
         rows.append((scene, info, wall, miou))
 
     load = os.getloadavg()[0]
-    print(f"\npreset {args.preset}, {os.cpu_count()} CPUs, load average at the end {load:.1f}\n")
+    setting = "".join(f", --set {a}" for a in args.assignments)
+    print(f"\npreset {args.preset}{setting}, {os.cpu_count()} CPUs, load average at the end {load:.1f}\n")
     print("| scene | views (train / held-out) | size | iterations | wall | CPU time | peak memory | Gaussians "
           "| held-out PSNR | held-out SSIM | held-out depth error | identity mIoU |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")

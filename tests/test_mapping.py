@@ -16,7 +16,7 @@ from sgloc_colmap.mapping.densify import DensityControl, reset_opacities
 from sgloc_colmap.mapping.gaussians import GaussianModel, exponential_lr, init_params, nearest_neighbor_scales
 from sgloc_colmap.mapping.identity import IdentityClassifier, identity_loss, knn_kl_loss, predict
 from sgloc_colmap.mapping.instances import assign_instances, class_to_instance, clean_instances, instance_table
-from sgloc_colmap.mapping.losses import photometric_loss, psnr, sparse_depth_loss, ssim
+from sgloc_colmap.mapping.losses import _blur_conv, _blur_opencv, photometric_loss, psnr, sparse_depth_loss, ssim
 from sgloc_colmap.mapping.ply import field_names, params_from_fields, read_ply, write_ply
 
 INRIA_DEGREE3 = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
@@ -210,6 +210,16 @@ def test_ssim_matches_the_reference_formula_and_its_gradient():
     assert float(ssim(x, y)) == pytest.approx(float(theirs), abs=0.02)
 
 
+def test_ssim_blur_opencv_and_convolution_agree():
+    """The CPU's OpenCV blur and the convolution that other devices use, on 3- and 1-channel maps."""
+    g = torch.Generator().manual_seed(0)
+    maps = [torch.rand(13, 17, 3, generator=g, dtype=torch.float64), torch.rand(13, 17, 1, generator=g,
+                                                                                dtype=torch.float64)]
+    kernel = get_gaussian_kernel1d(11, 1.5, dtype=torch.float64).reshape(-1)
+    for mine, theirs in zip(_blur_opencv(maps, kernel), _blur_conv(maps, kernel)):
+        assert mine.shape == theirs.shape and torch.allclose(mine, theirs, atol=1e-12)
+
+
 def test_losses_and_metrics():
     g = torch.Generator().manual_seed(0)
     a = torch.rand(30, 40, 3, generator=g)
@@ -245,6 +255,20 @@ def test_sparse_depth_loss_samples_at_colmap_pixel_centres_and_has_gradients():
     assert depth.grad[:, 2].sum() > 0 and depth.grad[:, 4:6].sum() < 0 and depth.grad[:, 7].abs().sum() == 0
     assert sparse_depth_loss(depth.detach(), alpha, behind, K) is None
     assert sparse_depth_loss(depth.detach(), torch.zeros(h, w, dtype=torch.float64), points, K) is None
+
+
+def test_identity_loss_is_the_cross_entropy_over_labelled_pixels_with_its_gradients():
+    g = torch.Generator().manual_seed(0)
+    classifier = IdentityClassifier(16, 5).double()
+    identity = torch.randn(6, 7, 16, generator=g, dtype=torch.float64, requires_grad=True)
+    labels = torch.randint(0, 5, (6, 7), generator=g)
+    params = [identity, classifier.linear.weight, classifier.linear.bias]
+    mine = identity_loss(identity, labels, classifier)
+    logits = classifier(identity).reshape(-1, 5)
+    reference = torch.nn.functional.cross_entropy(logits, labels.reshape(-1), ignore_index=0) / math.log(5)
+    assert float(mine.detach()) == pytest.approx(float(reference.detach()), abs=1e-12)
+    for a, b in zip(torch.autograd.grad(mine, params), torch.autograd.grad(reference, params)):
+        assert torch.allclose(a, b, atol=1e-12)
 
 
 def test_identity_training_separates_two_objects():

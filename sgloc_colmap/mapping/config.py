@@ -135,7 +135,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "max_side": 384,
         "iterations": 2000,
-        "num_threads": 1,  # torch's small per-iteration ops gain nothing from threads that the renderer needs
         "sh_degree": 1,
         "sh_increase_every_fraction": 0.25,
         "lambda_depth": 0.1,

@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from scipy.spatial import cKDTree
 from torch import Tensor
 
@@ -30,8 +29,33 @@ class IdentityClassifier(torch.nn.Module):
         return self.linear(identity)
 
 
+class _CrossEntropy(torch.autograd.Function):
+    """Mean cross-entropy of a linear classifier's logits, ``identity @ weight.T + bias``, with one exp pass and the
+    softmax kept for the backward: autograd's log-softmax, its backward and the one-hot of the NLL's backward are
+    four passes over the [N, C] logits, most of the 2D identity loss on a CPU. Backward runs once (no
+    ``retain_graph``): it overwrites the saved softmax."""
+
+    @staticmethod
+    def forward(ctx, identity: Tensor, labels: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        logits = torch.addmm(bias, identity, weight.T)
+        picked = logits.gather(1, labels[:, None])[:, 0]
+        peak = logits.amax(dim=1, keepdim=True)
+        prob = logits.sub_(peak).exp_()
+        total = prob.sum(dim=1, keepdim=True)
+        prob.div_(total)
+        ctx.save_for_backward(identity, labels, weight, prob)
+        return (peak[:, 0] + total[:, 0].log() - picked).mean()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, Tensor, Tensor]:
+        identity, labels, weight, d_logits = ctx.saved_tensors  # the softmax, turned into its gradient in place:
+        d_logits[torch.arange(len(labels)), labels] -= 1.0
+        d_logits.mul_(grad / len(labels))
+        return d_logits @ weight, None, d_logits.T @ identity, d_logits.sum(dim=0)
+
+
 def identity_loss(identity: Tensor, labels: Tensor, classifier: IdentityClassifier) -> Tensor:
-    """2D identity cross-entropy, normalised by log(num_classes) as Gaussian Grouping.
+    """2D identity cross-entropy over the labelled pixels, normalised by log(num_classes) as Gaussian Grouping.
 
     Args:
         identity: [H, W, D] rendered encodings.
@@ -39,10 +63,12 @@ def identity_loss(identity: Tensor, labels: Tensor, classifier: IdentityClassifi
     Returns:
         scalar loss (0 when no pixel is labelled).
     """
-    if not bool((labels > 0).any()):
+    labelled = labels.reshape(-1) > 0
+    if not bool(labelled.any()):
         return identity.sum() * 0.0
-    logits = classifier(identity).reshape(-1, classifier.num_classes)
-    loss = F.cross_entropy(logits, labels.reshape(-1), ignore_index=0)
+    linear = classifier.linear
+    loss = _CrossEntropy.apply(identity.reshape(-1, identity.shape[-1])[labelled], labels.reshape(-1)[labelled],
+                               linear.weight, linear.bias)
     return loss / math.log(max(classifier.num_classes, 2))
 
 

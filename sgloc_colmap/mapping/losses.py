@@ -3,11 +3,14 @@
 SSIM is the 3DGS reference implementation's (11x11 Gaussian window, sigma 1.5, zero padding, C1 = 0.01^2,
 C2 = 0.03^2) with a hand-written backward pass, as fused-ssim does on GPUs: the window is applied as two 1D
 passes over the five statistics at once, and the gradient is three more blurred maps. Autograd through the
-same formula costs about sixty full-image operations per iteration, more than the rasterizer on a CPU.
+same formula costs about sixty full-image operations per iteration, more than the rasterizer on a CPU. On the
+CPU the blur is OpenCV's separable filter, 12x torch's grouped convolution (2.8 against 33 ms for the five
+statistics of a 384x256 image on one thread).
 """
 
 from __future__ import annotations
 
+import cv2
 import torch
 import torch.nn.functional as F
 from kornia.filters import get_gaussian_kernel1d
@@ -16,19 +19,31 @@ from torch import Tensor
 C1, C2 = 0.01**2, 0.03**2
 
 
-def _blur(maps: Tensor, kernel: Tensor) -> Tensor:
-    """Separable zero-padded Gaussian blur of [1, C, H, W] maps (self-adjoint: the kernel is symmetric)."""
-    c, k = maps.shape[1], kernel.shape[0]
-    maps = F.conv2d(maps, kernel.view(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, k // 2), groups=c)
-    return F.conv2d(maps, kernel.view(1, 1, k, 1).expand(c, 1, k, 1), padding=(k // 2, 0), groups=c)
+def _blur(maps: list[Tensor], kernel: Tensor) -> list[Tensor]:
+    """Separable zero-padded Gaussian blur of [H, W, C] maps (self-adjoint: the kernel is symmetric)."""
+    return (_blur_opencv if kernel.device.type == "cpu" else _blur_conv)(maps, kernel)
+
+
+def _blur_opencv(maps: list[Tensor], kernel: Tensor) -> list[Tensor]:
+    k = kernel.numpy()
+    return [torch.from_numpy(cv2.sepFilter2D(m.contiguous().numpy(), -1, k, k, borderType=cv2.BORDER_CONSTANT))
+            .view(m.shape) for m in maps]  # OpenCV drops a single channel's axis
+
+
+def _blur_conv(maps: list[Tensor], kernel: Tensor) -> list[Tensor]:
+    c, k = sum(m.shape[-1] for m in maps), kernel.shape[0]
+    chw = torch.cat(maps, dim=-1).permute(2, 0, 1)[None]
+    chw = F.conv2d(chw, kernel.view(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, k // 2), groups=c)
+    chw = F.conv2d(chw, kernel.view(1, 1, k, 1).expand(c, 1, k, 1), padding=(k // 2, 0), groups=c)
+    return list(chw[0].permute(1, 2, 0).split([m.shape[-1] for m in maps], dim=-1))
 
 
 class _SSIM(torch.autograd.Function):
-    """Mean SSIM of x against y ([1, C, H, W]); differentiable w.r.t. x only."""
+    """Mean SSIM of x against y ([H, W, C]); differentiable w.r.t. x only."""
 
     @staticmethod
     def forward(ctx, x: Tensor, y: Tensor, kernel: Tensor) -> Tensor:
-        mu_x, mu_y, xx, yy, xy = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), kernel).chunk(5, dim=1)
+        mu_x, mu_y, xx, yy, xy = _blur([x, y, x * x, y * y, x * y], kernel)
         mu_xy, mu_xx, mu_yy = mu_x * mu_y, mu_x * mu_x, mu_y * mu_y
         a1, a2 = 2 * mu_xy + C1, 2 * (xy - mu_xy) + C2
         b1, b2 = mu_xx + mu_yy + C1, (xx - mu_xx) + (yy - mu_yy) + C2
@@ -36,21 +51,21 @@ class _SSIM(torch.autograd.Function):
         s = a1 * a2 * inv
         # Partial derivatives of the SSIM map w.r.t. the blurred mu_x, E[x^2] and E[xy].
         d_mu = 2 * mu_y * (a2 - a1) * inv - 2 * mu_x * s * (1.0 / b1 - 1.0 / b2)
-        ctx.save_for_backward(x, y, torch.cat([d_mu, -s / b2, 2 * a1 * inv], dim=1), kernel)
+        ctx.save_for_backward(x, y, d_mu, -s / b2, 2 * a1 * inv, kernel)
         return s.mean()
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
-        x, y, partials, kernel = ctx.saved_tensors
-        g_mu, g_xx, g_xy = _blur(partials * (grad / x.numel()), kernel).chunk(3, dim=1)
+        x, y, *partials, kernel = ctx.saved_tensors
+        scale = grad / x.numel()
+        g_mu, g_xx, g_xy = _blur([p * scale for p in partials], kernel)
         return g_mu + 2 * x * g_xx + y * g_xy, None, None
 
 
 def ssim(pred: Tensor, target: Tensor, window_size: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM of two HxWx3 images in [0, 1]; differentiable w.r.t. ``pred``."""
     kernel = get_gaussian_kernel1d(window_size, sigma, dtype=pred.dtype, device=pred.device).reshape(-1)
-    x, y = pred.permute(2, 0, 1)[None].contiguous(), target.permute(2, 0, 1)[None].contiguous()
-    return _SSIM.apply(x, y.to(x.dtype), kernel)
+    return _SSIM.apply(pred.contiguous(), target.to(pred.dtype).contiguous(), kernel)
 
 
 def photometric_loss(pred: Tensor, target: Tensor, lambda_dssim: float = 0.2) -> Tensor:
