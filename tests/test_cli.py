@@ -113,4 +113,4 @@ def test_config_show_prints_fields_with_their_docs(capsys):
     assert "photos = 3" in out and "topk = 2  # coarse candidates" in out and "icomma.steps = " in out
     assert main(["config", "show", "map", "--conf", "cpu"]) == 0
     out = capsys.readouterr().out
-    assert "iterations = 2000" in out and "submaps.side" in out and "retrieval.epochs" in out
+    assert "iterations = 1000" in out and "submaps.side" in out and "retrieval.epochs" in out

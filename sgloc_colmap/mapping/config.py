@@ -134,17 +134,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Tuned for a 2-core CPU: low resolution, a short schedule, a small budget, SH degree 1.
     "cpu": {
         "max_side": 384,
-        "iterations": 2000,
+        "iterations": 1000,
         "sh_degree": 1,
         "sh_increase_every_fraction": 0.25,
-        "lambda_depth": 0.1,
+        # castle_p19 at 1000 iterations: rendered depth 21 % -> 1.6 % off at the held-out views' points (0.1 -> 0.5)
+        "lambda_depth": 0.5,
         "densify_from_fraction": 0.05,
         "densify_until_fraction": 0.6,
         "densify_every_iterations": 100,
         "opacity_reset_every_fraction": 0.3,
         "max_gaussians": 200_000,
         "identity_from_fraction": 0.6,  # after the last densification and opacity reset: identities on settled geometry
-        "identity_lr": 0.025,  # 10x Gaussian Grouping's: identities get ~1000 instead of 30000 iterations
+        "identity_lr": 0.025,  # 10x Gaussian Grouping's: identities get 400 instead of 30000 iterations
         "classifier_lr": 0.005,
         "reg3d_every_iterations": 5,
         "checkpoint_every_iterations": 250,
