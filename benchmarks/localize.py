@@ -168,7 +168,7 @@ def print_profiles(rows: list[tuple[str, str, dict]]) -> None:
             print(f"- {dataset}, {method} (ms / query): {steps_text}")
 
 
-def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_test: Path, topk: int,
+def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_test: Path, topk: int | None,
               threads: int | str | None = None, tag: str = "") -> dict:
     """One sgloc row; ``threads``: the localizer's ``num_threads``; ``tag`` tells the results of a variant apart."""
     suffix = "".join(f"_{part}" for part in (f"threads-{threads}" if threads is not None else "", tag) if part)
@@ -306,7 +306,7 @@ def main() -> None:
     parser.add_argument("--num-neighbors", type=int, default=10, help="pairs per image in known-pose triangulation")
     parser.add_argument("--modes", nargs="+", choices=tuple(PRESETS), help="localizer presets",
                         default=["pnp", "pnp+photos", "none"])
-    parser.add_argument("--topk", type=int, default=5)
+    parser.add_argument("--topk", type=int, help="coarse candidates per query (default: the conf's)")
     parser.add_argument("--baseline-pairs", choices=("auto", "retrieval", "all"), default="auto")
     parser.add_argument("--hloc", nargs="?", type=Path, const=hloc_reference.SHARED_HLOC, default=None,
                         help="also run real hloc (an installed hloc, or the checkout at this path; default: "

@@ -134,7 +134,7 @@ def folder_project(model_dir: Path, query_dir: Path, out_dir: Path, gt: Path | N
 def main(model: Path, images: Path, outputs: Path, holdout_every: int | None = None, holdout_offset: int = 0,
          query_list: Path | None = None, query_images: Path | None = None, gt: Path | None = None,
          preset: str = "cpu", iterations: int | None = None, max_side: int | None = None, refine: str = "pnp",
-         topk: int = 5, features: str = "disk+lightglue", triangulation_max_side: int | None = None
+         topk: int | None = None, features: str = "disk+lightglue", triangulation_max_side: int | None = None
          ) -> dict[str, Any] | None:
     """Run the recipe; returns the metrics (None without ground truth)."""
     model, images, outputs = Path(model), Path(images), Path(outputs)

@@ -37,7 +37,7 @@ def find_scenes(dataset: Path, scenes: list[str] | None) -> list[str]:
 
 def main(dataset: Path, outputs: Path, scenes: list[str] | None = None, pgt: Path | None = None,
          frame_step: int = 1, every: int | None = None, max_queries: int | None = None, preset: str = "cpu",
-         iterations: int | None = None, max_side: int | None = None, refine: str = "pnp", topk: int = 5
+         iterations: int | None = None, max_side: int | None = None, refine: str = "pnp", topk: int | None = None
          ) -> dict[str, dict[str, Any]]:
     """Run the recipe on each scene; returns {scene: metrics}."""
     from data_tools import seven_scenes

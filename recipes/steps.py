@@ -72,7 +72,7 @@ def is_complete(results: Path, queries: Path) -> bool:
                for name, _ in parse_image_list(queries, with_intrinsics=True))
 
 
-def localize(map_dir: Path, queries: Path, image_dir: Path, results: Path, refine: str = "pnp", topk: int = 5,
+def localize(map_dir: Path, queries: Path, image_dir: Path, results: Path, refine: str = "pnp", topk: int | None = None,
              retrieval: Path | None = None, photos: int | None = None, photos_model: Path | None = None,
              conf: dict | None = None) -> Path:
     """``sgloc_colmap.localize_sfm.main`` (resuming a partial results file), unless every query is done;
@@ -117,12 +117,12 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, help="mapping iterations (default: the preset's)")
     parser.add_argument("--max-side", type=int, help="mapping image size (default: the preset's)")
     parser.add_argument("--refine", choices=REFINE_MODES, default="pnp")
-    parser.add_argument("--topk", type=int, default=5, help="coarse candidates per query")
+    parser.add_argument("--topk", type=int, help="coarse candidates per query (default: the conf's)")
 
 
 def run_converted(converted: Path, image_dir: Path, out_dir: Path, preset: str = "cpu",
                   iterations: int | None = None, max_side: int | None = None, every: int | None = None,
-                  refine: str = "pnp", topk: int = 5, max_queries: int | None = None) -> dict[str, Any]:
+                  refine: str = "pnp", topk: int | None = None, max_queries: int | None = None) -> dict[str, Any]:
     """A converted RGB-D scene (``sfm/``, ``gt/``, query and test lists of data_tools) -> map -> localize ->
     evaluate; ``max_queries`` keeps an evenly spaced subset of the test frames."""
     queries, list_test = subsample_queries(converted / "queries_with_intrinsics.txt", converted / "list_test.txt",

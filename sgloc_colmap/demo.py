@@ -113,7 +113,7 @@ def visual_report(out_dir: Path, map_dir: Path, scene: Path, gt_model: Path, que
 
 
 def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1000, every: int = 3,
-         modes: tuple[str, ...] = MODES, topk: int = 5) -> dict[str, Any]:
+         modes: tuple[str, ...] = MODES, topk: int | None = None) -> dict[str, Any]:
     """Run the whole pipeline on a generated scene under ``out_dir``.
 
     Args:
@@ -186,7 +186,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, default=1000, help="mapping iterations")
     parser.add_argument("--every", type=int, default=3, help="map from every n-th training frame")
     parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES), help="refinement modes")
-    parser.add_argument("--topk", type=int, default=5, help="coarse candidates per query")
+    parser.add_argument("--topk", type=int, help="coarse candidates per query (default: the conf's)")
 
 
 def run_from_args(args: argparse.Namespace) -> dict[str, Any]:

@@ -465,7 +465,7 @@ def add_arguments(parser: argparse.ArgumentParser, hloc_flags: bool = False) -> 
     parser.add_argument("--retrieval", type=Path, help="hloc pairs file: coarse poses from these mapping images "
                         "instead of semantic retrieval")
     parser.add_argument("--refine", choices=REFINE_MODES, help="fine stage (default: pnp)")
-    parser.add_argument("--topk", type=int, help="coarse candidates per query (default: 5)")
+    parser.add_argument("--topk", type=int, help="coarse candidates per query (default: the conf's, 10)")
     add_conf_arguments(parser, PRESETS)
     parser.add_argument("--photos", type=int, help="finish with this many mapping photos nearest to the refined "
                         "pose and the 10 (photo_retrieved) nearest to the coarse candidates, 2D-3D through the map's "

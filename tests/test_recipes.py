@@ -49,7 +49,7 @@ def test_recipe_arguments(tmp_path):
     args = parse(seven_scenes, ["--dataset", "7s", "--outputs", "out", "--scenes", "chess", "fire",
                                 "--max-queries", "20", "--refine", "icomma", "--iterations", "500"])
     assert args.scenes == ["chess", "fire"] and args.max_queries == 20 and args.refine == "icomma"
-    assert args.iterations == 500 and args.preset == "cpu" and args.topk == 5 and args.pgt is None
+    assert args.iterations == 500 and args.preset == "cpu" and args.topk is None and args.pgt is None
     args = parse(twelve_scenes, ["--dataset", "12s", "--outputs", "out", "--frame-step", "10"])
     assert args.frame_step == 10 and args.scenes is None and args.refine == "pnp"
     args = parse(colmap_project, ["--model", "m", "--images", "i", "--outputs", "o", "--holdout-every", "2",

@@ -47,7 +47,7 @@ class LocalizerConf:
     """Everything the :class:`.Localizer` does; pixels are of the working resolution unless said otherwise."""
 
     refine: str = "pnp"  # "pnp" | "icomma" | "none" (coarse pose of the best filtered candidate)
-    topk: int = 5  # coarse candidates (semantic retrieval, or the first k of a pairs file)
+    topk: int = 10  # coarse candidates (semantic retrieval, or the first k of a pairs file)
     retrieval_method: str = "semantic"  # SemanticRetriever method ("semantic" | "global")
     features: str | dict = "sift"  # sgloc_colmap.features preset or conf of the query <-> render matching
     match_max_side: int | None = None  # the matcher sees images downscaled to this (its conf's resize_max; None:
