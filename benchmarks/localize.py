@@ -9,7 +9,8 @@ Datasets (``--datasets``; everything is cached under ``--work-dir`` and reused b
 - ``demo``: the generated room (data_tools.synthetic_scene, 7-Scenes layout) converted with depth-backprojected
   points, mapped from every 3rd training frame; queries: evenly spaced test frames.
 - ``7scenes``: ../shared/datasets/7scenes_redkitchen/sfm_pgt (SfM pseudo ground truth): map from frames 0-395,
-  query frames 400-495.
+  query frames 400-495; with ``--depth-maps`` the mapping frames' Kinect depth, moved into their colour cameras
+  (data_tools.seven_scenes.write_model_depth_maps), supervises the map's depth too.
 - ``castle`` / ``herzjesu``: ../shared/datasets/castle_p19 and herzjesu_p8: map from the even images, query the
   odd ones; ground truth in gt/.
 Real datasets: the query images are taken out and the rest re-triangulated with known poses
@@ -41,7 +42,7 @@ made by ``sgloc map`` and counted in the build seconds).
 
     python -m benchmarks.localize [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
         [--iterations N] [--max-queries N] [--modes pnp pnp+photos pnp+photos-disk none ...] [--hloc [PATH]]
-        [--no-baseline] [--threads auto|N] [--busy]
+        [--no-baseline] [--threads auto|N] [--busy] [--depth-maps] [--set FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ import numpy as np
 from benchmarks import hloc_baseline
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import logger
+from sgloc_colmap.conf import parse_assignments
 from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs
 from sgloc_colmap.localization import PRESETS, make_conf
 
@@ -92,7 +94,7 @@ def prepare_demo(work: Path, args: argparse.Namespace) -> Prepared:
         synthetic_scene.main(scene, layout="7scenes", overwrite=True)
         seven_scenes.main(scene, converted)
     map_dir = steps.build_map(converted / "sfm", scene, work / "map", args.preset, args.iterations or 1000,
-                              every=3)
+                              every=3, overrides=parse_assignments(args.assignments))
     info = load_reconstruction(map_dir / "reference")
     posed = work / "baseline_posed"
     if not steps.has_model(work / "baseline_sfm"):
@@ -105,10 +107,17 @@ def prepare_demo(work: Path, args: argparse.Namespace) -> Prepared:
 
 
 def prepare_project(work: Path, args: argparse.Namespace, model: Path, images: Path, query_names: list[str],
-                    mapping_names: list[str]) -> Prepared:
+                    mapping_names: list[str], depth_scene: Path | None = None) -> Prepared:
+    """Split the project, build its map; ``depth_scene``: a 7-Scenes scene whose depth frames give the mapping
+    images depth maps (beside the mapping model, where ``sgloc map`` finds them)."""
+    from data_tools import seven_scenes
+
     project = colmap_project.split_project(model, images, work, query_names, FEATURES,
                                            num_neighbors=args.num_neighbors, mapping_names=mapping_names)
-    map_dir = steps.build_map(project.mapping_model, images, work / "map", args.preset, args.iterations)
+    if depth_scene is not None and not (work / "map" / "map.json").is_file():
+        seven_scenes.write_model_depth_maps(depth_scene, project.mapping_model, project.mapping_model.parent)
+    map_dir = steps.build_map(project.mapping_model, images, work / "map", args.preset, args.iterations,
+                              overrides=parse_assignments(args.assignments))
     return Prepared(map_dir, project.mapping_model, images, project.queries, project.list_test, model)
 
 
@@ -121,7 +130,7 @@ def prepare(name: str, work: Path, args: argparse.Namespace) -> Prepared:
         frame = {n: int(n.split("frame-")[1][:6]) for n in names}
         mapping = [n for n in names if frame[n] <= 395][::args.map_every]
         return prepare_project(work, args, model, model.parent, [n for n in names if 400 <= frame[n] <= 495],
-                               mapping)
+                               mapping, model.parent if args.depth_maps else None)
     folder = DATASETS_DIR / {"castle": "castle_p19", "herzjesu": "herzjesu_p8"}[name]
     names = sorted(im.name for im in load_reconstruction(folder / "gt").images.values())
     return prepare_project(work, args, folder / "gt", folder / "images", names[1::2], names[0::2])
@@ -303,6 +312,9 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, help="mapping iterations (default: the preset's; demo 1000)")
     parser.add_argument("--max-queries", type=int, help="evenly spaced queries per dataset (default: all)")
     parser.add_argument("--map-every", type=int, default=1, help="7scenes: map from every n-th of frames 0-395")
+    parser.add_argument("--depth-maps", action="store_true", help="7scenes: map with the Kinect depth too")
+    parser.add_argument("--set", dest="assignments", action="append", metavar="FIELD=VALUE", default=[],
+                        help="override one MappingConf field of every map, e.g. --set antialiased=true (repeatable)")
     parser.add_argument("--num-neighbors", type=int, default=10, help="pairs per image in known-pose triangulation")
     parser.add_argument("--modes", nargs="+", choices=tuple(PRESETS), help="localizer presets",
                         default=["pnp", "pnp+photos", "none"])
@@ -343,7 +355,8 @@ def main() -> None:
             baseline = run_baseline(prepared, work, queries, list_test, args.baseline_pairs)
             rows.append((name, f"baseline ({baseline['pairs']})", baseline))
         logger.info(f"[bench] {name} done")
-    print(f"\nmapping preset {args.preset}, iterations {args.iterations or 'preset (demo: 1000)'}, "
+    setting = "".join(f", --set {a}" for a in args.assignments) + (", 7scenes depth maps" if args.depth_maps else "")
+    print(f"\nmapping preset {args.preset}{setting}, iterations {args.iterations or 'preset (demo: 1000)'}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, features {FEATURES}, localizer threads "
           f"{args.threads or 'as torch starts them'}")
     print_table(rows)

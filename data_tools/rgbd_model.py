@@ -6,12 +6,17 @@ Output folder:
   the model has real multi-view tracks.
 - ``gt/``: COLMAP model (poses only) of all kept frames, training and test: the reference for ``sgloc evaluate``.
 - ``queries_with_intrinsics.txt`` (hloc query list) and ``list_test.txt`` for the test frames.
-Depth and colour are assumed registered (same extrinsics) as 7-Scenes and 12-Scenes tools usually do;
-each keeps its own intrinsics.
+- with ``depth_maps``: ``stereo/depth_maps/<name>.geometric.bin``, each training frame's depth as its colour camera
+  sees it (COLMAP's dense-workspace layout, :mod:`sgloc_colmap.io.depth_maps`), which ``sgloc map`` then trains
+  its depth against.
+Depth and colour are assumed registered (same extrinsics) as 7-Scenes and 12-Scenes tools usually do, unless a
+frame says how its depth camera sits in its colour camera (``RGBDFrame.rgb_from_depth``); each keeps its own
+intrinsics.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,6 +28,7 @@ import pycolmap
 from sgloc_colmap import logger
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.io import read_image, rigid_from_matrix, write_image_list
+from sgloc_colmap.io.depth_maps import WORKSPACE_FOLDER, write_depth_map
 from sgloc_colmap.io.poses import is_rotation_matrix
 
 
@@ -35,6 +41,7 @@ class RGBDFrame:
     depth_path: Path | None
     cam_from_world: np.ndarray  # [4,4]
     camera: pycolmap.Camera  # RGB intrinsics for this frame's image size
+    rgb_from_depth: np.ndarray | None = None  # [4,4] depth camera -> colour camera; None: registered (identity)
 
 
 @dataclass
@@ -151,6 +158,45 @@ def transform(mat: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ mat[:3, :3].T + mat[:3, 3]
 
 
+def depth_in_color(frame: RGBDFrame, depth_K: np.ndarray, conf: DepthModelConf) -> np.ndarray:
+    """The frame's depth as its colour camera sees it: [H, W] float32 z-depth in metres (0: none).
+
+    Every valid depth pixel is lifted with ``depth_K``, moved into the colour camera (``frame.rgb_from_depth``) and
+    projected, the nearest one kept per pixel. The map has the colour image's aspect ratio at the depth image's
+    width: a colour image larger than the depth one would otherwise get holes between the projected samples.
+    """
+    depth = read_depth(frame.depth_path, conf.depth_scale, conf.max_depth)
+    points, _ = backproject(depth, depth_K, stride=1)
+    if frame.rgb_from_depth is not None:
+        points = transform(frame.rgb_from_depth, points)
+    camera = copy.deepcopy(frame.camera)
+    width = min(depth.shape[1], camera.width)
+    camera.rescale(width, max(1, round(camera.height * width / camera.width)))
+    points = points[points[:, 2] > 1e-6]
+    uv = camera.img_from_cam(points)
+    col, row = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
+    out = np.full((camera.height, camera.width), np.inf, dtype=np.float32)
+    np.minimum.at(out, (row[inside], col[inside]), points[inside, 2].astype(np.float32))
+    return np.where(np.isfinite(out), out, 0).astype(np.float32)
+
+
+def write_depth_maps(out_dir: Path, frames: list[RGBDFrame], depth_K: np.ndarray, conf: DepthModelConf) -> Path:
+    """``out_dir/stereo/depth_maps/<name>.geometric.bin`` of every frame (:func:`depth_in_color`); the folder."""
+    folder = out_dir / WORKSPACE_FOLDER
+    for frame in frames:
+        write_depth_map(folder / f"{frame.name}.geometric.bin", depth_in_color(frame, depth_K, conf))
+    logger.info(f"Wrote {len(frames)} depth maps to {folder}")
+    return folder
+
+
+def add_depth_maps_argument(parser) -> None:
+    """The converters' ``--depth-maps`` flag (argparse)."""
+    parser.add_argument("--depth-maps", action="store_true",
+                        help="also write the training frames' depth maps (OUT_DIR/stereo/depth_maps, COLMAP's layout): "
+                             "sgloc map then trains its depth against them")
+
+
 def sample_points(
     frames: list[RGBDFrame], depth_K: np.ndarray, conf: DepthModelConf
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -236,8 +282,10 @@ def write_benchmark(
     conf: DepthModelConf,
     stats: ConversionStats,
     source: str,
+    depth_maps: bool = False,
 ) -> ConversionStats:
-    """Write ``sfm/``, ``gt/``, ``queries_with_intrinsics.txt``, ``list_test.txt`` and ``conversion.json``."""
+    """Write ``sfm/``, ``gt/``, ``queries_with_intrinsics.txt``, ``list_test.txt``, ``conversion.json`` and with
+    ``depth_maps`` the training frames' depth maps."""
     if not train:
         raise InputError("no usable training frames", source)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -250,6 +298,8 @@ def write_benchmark(
     gt.write_binary(out_dir / "gt")
     write_image_list(out_dir / "queries_with_intrinsics.txt", [(f.name, f.camera) for f in test])
     write_image_list(out_dir / "list_test.txt", [f.name for f in test])
+    if depth_maps:
+        write_depth_maps(out_dir, train, depth_K, conf)
     stats.num_train, stats.num_test = len(train), len(test)
     stats.num_points3D = model.num_points3D()
     stats.mean_track_length = float(model.compute_mean_track_length()) if model.num_points3D() else 0.0

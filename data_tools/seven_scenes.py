@@ -5,6 +5,11 @@ usual convention (f=525, c=(320,240) at 640x480, scaled to the actual image size
 ``camera-intrinsics.txt`` when the scene has one, else 585/320/240. Pseudo-GT pose files
 (``name qw qx qy qz tx ty tz [f]``, world-to-camera) replace the dataset poses (and focal) of the frames they list.
 Image names are as hloc's 7-Scenes pipeline writes them: ``seq-03/frame-000844.color.png``.
+
+The dataset's poses are the depth camera's (KinectFusion), and its depth is not registered to the colour
+images: where a pseudo-GT pose replaces a frame's, its depth reaches the colour camera through both poses
+(``rgb_from_depth``), for the depth maps that ``--depth-maps`` writes and :func:`write_model_depth_maps` writes for
+any COLMAP model over a scene's frames.
 """
 
 from __future__ import annotations
@@ -20,9 +25,18 @@ import pycolmap
 from sgloc_colmap import logger
 from sgloc_colmap.conf import build_conf
 from sgloc_colmap.errors import InputError
-from sgloc_colmap.io import check_writable, matrix_from_rigid, parse_poses
+from sgloc_colmap.io import check_writable, load_reconstruction, matrix_from_rigid, parse_poses
 
-from .rgbd_model import ConversionStats, DepthModelConf, RGBDFrame, probe_frame, read_pose_file, write_benchmark
+from .rgbd_model import (
+    ConversionStats,
+    DepthModelConf,
+    RGBDFrame,
+    add_depth_maps_argument,
+    probe_frame,
+    read_pose_file,
+    write_benchmark,
+    write_depth_maps,
+)
 
 RGB_FOCAL, RGB_CENTER, REFERENCE_SIZE = 525.0, (320.0, 240.0), (640, 480)
 DEPTH_K_DEFAULT = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
@@ -107,17 +121,22 @@ def load_frames(
             name = f"{seq}/{color.name}"
             key = frame_key(name)
             frame_focal = focal
+            try:
+                depth_from_world = read_pose_file(pose_path)
+            except InputError as e:
+                if key not in pgt:
+                    stats.skip(e.problem, pose_path)
+                    continue
+                depth_from_world = None
+            cam_from_world, rgb_from_depth = depth_from_world, None
             if key in pgt:
                 cam_from_world, pgt_focal = pgt[key]
                 frame_focal = pgt_focal if pgt_focal is not None else focal
-            else:
-                try:
-                    cam_from_world = read_pose_file(pose_path)
-                except InputError as e:
-                    stats.skip(e.problem, pose_path)
-                    continue
+                if depth_from_world is not None:
+                    rgb_from_depth = cam_from_world @ np.linalg.inv(depth_from_world)
             camera = rgb_camera(width, height, frame_focal, center)
-            frames.append(RGBDFrame(name, color, depth if depth.is_file() else None, cam_from_world, camera))
+            frames.append(RGBDFrame(name, color, depth if depth.is_file() else None, cam_from_world, camera,
+                                    rgb_from_depth))
     return frames
 
 
@@ -130,8 +149,10 @@ def main(
     frame_step: int = 1,
     holdout_every: int | None = None,
     conf: DepthModelConf | None = None,
+    depth_maps: bool = False,
 ) -> ConversionStats:
-    """Convert a 7-Scenes scene folder into ``out_dir`` (see data_tools.rgbd_model for the layout)."""
+    """Convert a 7-Scenes scene folder into ``out_dir`` (see data_tools.rgbd_model for the layout; ``depth_maps``:
+    also the training frames' depth maps)."""
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     conf = conf or DepthModelConf()
     if not scene_dir.is_dir():
@@ -144,7 +165,7 @@ def main(
     test_seqs = read_split(scene_dir / "TestSplit.txt") or []
     if not test_seqs and holdout_every is None:
         logger.warning(f"{scene_dir / 'TestSplit.txt'} not found and no --holdout-every: no test frames")
-    depth_K = read_intrinsics_file(scene_dir / "camera-intrinsics.txt")
+    depth_K = depth_intrinsics(scene_dir)
     stats = ConversionStats()
     pgt_poses = read_pgt(list(pgt or []))
     train = load_frames(scene_dir, train_seqs, stats, focal, principal_point, pgt_poses, need_depth=True)
@@ -154,12 +175,59 @@ def main(
         train = [f for i, f in enumerate(train) if (i + 1) % holdout_every != 0]
     train = train[::frame_step]
     if depth_K is None:
-        depth_K = DEPTH_K_DEFAULT.copy()
-        if train:
-            h, w = cv2.imread(str(train[0].depth_path), cv2.IMREAD_UNCHANGED).shape[:2]
-            depth_K[0] *= w / REFERENCE_SIZE[0]
-            depth_K[1] *= h / REFERENCE_SIZE[1]
-    return write_benchmark(out_dir, train, test, depth_K, conf, stats, str(scene_dir))
+        depth_K = default_depth_intrinsics(train[0].depth_path) if train else DEPTH_K_DEFAULT.copy()
+    return write_benchmark(out_dir, train, test, depth_K, conf, stats, str(scene_dir), depth_maps)
+
+
+def depth_intrinsics(scene_dir: Path) -> np.ndarray | None:
+    """The depth camera's 3x3 matrix from the scene's ``camera-intrinsics.txt``, or None when it has none."""
+    return read_intrinsics_file(scene_dir / "camera-intrinsics.txt")
+
+
+def default_depth_intrinsics(depth_path: Path) -> np.ndarray:
+    """585 / (320, 240) at 640x480, scaled to the size of the depth image ``depth_path``."""
+    h, w = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).shape[:2]
+    depth_K = DEPTH_K_DEFAULT.copy()
+    depth_K[0] *= w / REFERENCE_SIZE[0]
+    depth_K[1] *= h / REFERENCE_SIZE[1]
+    return depth_K
+
+
+def write_model_depth_maps(scene_dir: Path, model_dir: Path, out_dir: Path,
+                           conf: DepthModelConf | None = None) -> Path:
+    """Depth maps (``out_dir/stereo/depth_maps``) for the images of a COLMAP model over a scene's frames (e.g. an
+    SfM pseudo ground truth, image names ``seq-01/frame-000000.color.png``): each frame's depth moved into its
+    colour camera through the model's pose and the dataset's depth-camera pose (``rgb_from_depth``). Images
+    without a depth frame or a readable pose file are left without a depth map (counted in the log).
+
+    Raises:
+        InputError: a missing scene folder or model.
+    """
+    scene_dir, conf = Path(scene_dir), conf or DepthModelConf()
+    if not scene_dir.is_dir():
+        raise InputError("scene folder not found", scene_dir)
+    model = load_reconstruction(model_dir)
+    depth_K = depth_intrinsics(scene_dir)
+    frames, stats = [], ConversionStats()
+    for image in sorted(model.images.values(), key=lambda im: im.name):
+        stem = scene_dir / frame_key(image.name)
+        depth_path, pose_path = stem.with_name(stem.name + ".depth.png"), stem.with_name(stem.name + ".pose.txt")
+        if not depth_path.is_file():
+            stats.skip("depth image missing", depth_path)
+            continue
+        try:
+            depth_from_world = read_pose_file(pose_path)
+        except InputError as e:
+            stats.skip(e.problem, pose_path)
+            continue
+        cam_from_world = matrix_from_rigid(image.cam_from_world())
+        frames.append(RGBDFrame(image.name, scene_dir / image.name, depth_path, cam_from_world,
+                                model.cameras[image.camera_id], cam_from_world @ np.linalg.inv(depth_from_world)))
+    if not frames:
+        raise InputError("no image of the model has a depth frame and a pose file in the scene", model_dir)
+    if depth_K is None:
+        depth_K = default_depth_intrinsics(frames[0].depth_path)
+    return write_depth_maps(Path(out_dir), frames, depth_K, conf)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -173,13 +241,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--holdout-every", type=int, help="move every Nth training frame to the test set")
     parser.add_argument("--voxel-size", type=float, default=DepthModelConf.voxel_size, help="metres per 3D point")
     parser.add_argument("--max-points", type=int, default=DepthModelConf.max_points)
+    add_depth_maps_argument(parser)
 
 
 def run_from_args(args: argparse.Namespace) -> ConversionStats:
     conf = build_conf(DepthModelConf, None, {"voxel_size": args.voxel_size, "max_points": args.max_points},
                       what="depth model")
     pp = tuple(args.principal_point) if args.principal_point else None
-    return main(args.scene_dir, args.out_dir, args.focal, pp, args.pgt, args.frame_step, args.holdout_every, conf)
+    return main(args.scene_dir, args.out_dir, args.focal, pp, args.pgt, args.frame_step, args.holdout_every, conf,
+                args.depth_maps)
 
 
 if __name__ == "__main__":

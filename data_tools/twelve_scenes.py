@@ -20,7 +20,15 @@ from sgloc_colmap.conf import build_conf
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.io import check_writable
 
-from .rgbd_model import ConversionStats, DepthModelConf, RGBDFrame, probe_frame, read_pose_file, write_benchmark
+from .rgbd_model import (
+    ConversionStats,
+    DepthModelConf,
+    RGBDFrame,
+    add_depth_maps_argument,
+    probe_frame,
+    read_pose_file,
+    write_benchmark,
+)
 
 SPLIT_LINE = re.compile(r"\s*(\S+)\s+\[frames=(\d+)\]\s+\[(\d+)\s*;\s*(\d+)\]\s*")
 
@@ -75,9 +83,10 @@ def scaled_camera(K: np.ndarray, info_size: tuple[int, int], image_size: tuple[i
 
 
 def main(
-    scene_dir: Path, out_dir: Path, frame_step: int = 1, conf: DepthModelConf | None = None
+    scene_dir: Path, out_dir: Path, frame_step: int = 1, conf: DepthModelConf | None = None, depth_maps: bool = False
 ) -> ConversionStats:
-    """Convert a 12-Scenes scene folder into ``out_dir`` (see data_tools.rgbd_model for the layout)."""
+    """Convert a 12-Scenes scene folder into ``out_dir`` (see data_tools.rgbd_model for the layout; ``depth_maps``:
+    also the training frames' depth maps)."""
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     conf = conf or DepthModelConf()
     info_path = scene_dir / "info.txt"
@@ -115,7 +124,7 @@ def main(
         (test if is_test else train).append(frame)
     if depth_size is not None:
         depth_K = np.asarray(scaled_camera(depth_K, (depth_w, depth_h), depth_size).calibration_matrix())
-    return write_benchmark(out_dir, train[::frame_step], test, depth_K, conf, stats, str(scene_dir))
+    return write_benchmark(out_dir, train[::frame_step], test, depth_K, conf, stats, str(scene_dir), depth_maps)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -124,12 +133,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-step", type=int, default=1, help="use every Nth training frame for the model")
     parser.add_argument("--voxel-size", type=float, default=DepthModelConf.voxel_size, help="metres per 3D point")
     parser.add_argument("--max-points", type=int, default=DepthModelConf.max_points)
+    add_depth_maps_argument(parser)
 
 
 def run_from_args(args: argparse.Namespace) -> ConversionStats:
     conf = build_conf(DepthModelConf, None, {"voxel_size": args.voxel_size, "max_points": args.max_points},
                       what="depth model")
-    return main(args.scene_dir, args.out_dir, args.frame_step, conf)
+    return main(args.scene_dir, args.out_dir, args.frame_step, conf, args.depth_maps)
 
 
 if __name__ == "__main__":

@@ -48,9 +48,9 @@ def triangulate(model_dir: Path, image_dir: Path, out_dir: Path, conf: str = "di
 
 
 def build_map(model_dir: Path, image_dir: Path, map_dir: Path, preset: str = "cpu", iterations: int | None = None,
-              max_side: int | None = None, every: int | None = None) -> Path:
+              max_side: int | None = None, every: int | None = None, overrides: dict | None = None) -> Path:
     """``sgloc map`` (splats, submaps, retrieval model, submap renders) unless all exist; an interrupted run
-    resumes from its checkpoint or after its last complete stage."""
+    resumes from its checkpoint or after its last complete stage. ``overrides``: MappingConf fields."""
     if all((map_dir / done).is_file() for done in (MAP_JSON, SUBMAPS_DONE, RETRIEVAL_DONE, VIEWS_DONE)):
         logger.info(f"[skip] map exists: {map_dir}")
         return map_dir
@@ -58,7 +58,7 @@ def build_map(model_dir: Path, image_dir: Path, map_dir: Path, preset: str = "cp
 
     resume = (map_dir / MAP_JSON).is_file() or (map_dir / "checkpoints" / "last.pt").is_file()
     sgloc_map.main(model_dir, image_dir, map_dir, preset=preset, max_side=max_side, iterations=iterations,
-                   every=every, resume=resume, overwrite=not resume and map_dir.exists())
+                   every=every, resume=resume, overwrite=not resume and map_dir.exists(), **(overrides or {}))
     return map_dir
 
 

@@ -9,8 +9,10 @@ import pycolmap
 import pytest
 
 from data_tools import seven_scenes, synthetic_scene, twelve_scenes
-from data_tools.rgbd_model import DepthModelConf, project, read_depth, transform
+from data_tools.rgbd_model import DepthModelConf, RGBDFrame, project, read_depth, transform, write_depth_maps
+from recipes.colmap_project import posed_subset
 from sgloc_colmap.io import load_reconstruction, matrix_from_rigid, parse_image_list, write_poses
+from sgloc_colmap.io.depth_maps import depth_map_path, read_depth_map
 from sgloc_colmap.io.poses import rigid_from_matrix
 
 from .conftest import shared_dataset
@@ -98,6 +100,59 @@ def test_seven_scenes_bad_frames_and_pgt(generated, tmp_path):
     assert image.camera.params[0] == 130.0
 
 
+def depth_map_agreement(depth_dir: Path, model: pycolmap.Reconstruction, xyz: np.ndarray) -> float:
+    """Fraction of the world points ``xyz`` [P, 3] in view of the model's images whose depth maps (``depth_dir``,
+    at their own resolution) agree with the points' depth within 3%."""
+    agree = []
+    for image in model.images.values():
+        depth = read_depth_map(depth_map_path(depth_dir, image.name))
+        camera = pycolmap.Camera(image.camera.todict())
+        camera.rescale(depth.shape[1], depth.shape[0])
+        points = transform(matrix_from_rigid(image.cam_from_world()), xyz)
+        points = points[points[:, 2] > 0.1]
+        uv = camera.img_from_cam(points)
+        h, w = depth.shape
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        measured = depth[uv[ok, 1].astype(int), uv[ok, 0].astype(int)]
+        valid = measured > 0
+        agree.append(np.abs(measured[valid] - points[ok, 2][valid]) < 0.03 * measured[valid])
+    return float(np.mean(np.concatenate(agree)))
+
+
+def test_seven_scenes_depth_maps_reach_the_colour_camera(generated, tmp_path):
+    scene = generated / "7scenes"
+    seven_scenes.main(scene, tmp_path / "out", conf=FAST, depth_maps=True)
+    folder = tmp_path / "out" / "stereo" / "depth_maps"
+    model = load_reconstruction(tmp_path / "out" / "sfm")
+    assert sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.geometric.bin")) == sorted(
+        f"{im.name}.geometric.bin" for im in model.images.values())
+    xyz = np.array([p.xyz for p in model.points3D.values()])
+    assert depth_map_agreement(folder, model, xyz) > 0.85  # the rest: points hidden behind others in a frame
+    # A model whose colour cameras sit elsewhere than the dataset's (depth-camera) poses: the depth reaches them
+    # through both poses, and still agrees with the world's points.
+    moved = load_reconstruction(tmp_path / "out" / "sfm")
+    turn = cv2.Rodrigues(np.array([0.0, 0.08, 0.02]))[0]
+    offset = np.eye(4)
+    offset[:3, :3], offset[:3, 3] = turn, [0.05, 0.0, -0.3]
+    for image in moved.images.values():
+        cam_from_world = offset @ matrix_from_rigid(image.cam_from_world())
+        moved.frames[image.frame_id].rig_from_world = rigid_from_matrix(cam_from_world)
+    (tmp_path / "moved").mkdir()
+    moved.write_binary(tmp_path / "moved")
+    folder = seven_scenes.write_model_depth_maps(scene, tmp_path / "moved", tmp_path / "moved_out")
+    moved = load_reconstruction(tmp_path / "moved")
+    assert depth_map_agreement(folder, moved, xyz) > 0.85
+    # as if depth and colour were registered: the depth lands in the moved cameras unmoved, and disagrees
+    frames = [RGBDFrame(im.name, scene / im.name, scene / im.name.replace(".color.png", ".depth.png"),
+                        matrix_from_rigid(im.cam_from_world()), im.camera) for im in moved.images.values()]
+    depth_K = seven_scenes.depth_intrinsics(scene)
+    depth_K = seven_scenes.default_depth_intrinsics(frames[0].depth_path) if depth_K is None else depth_K
+    unmoved = write_depth_maps(tmp_path / "unmoved", frames, depth_K, DepthModelConf())
+    assert depth_map_agreement(unmoved, moved, xyz) < 0.5
+    with pytest.raises(ValueError, match="no image of the model has a depth frame"):
+        seven_scenes.write_model_depth_maps(tmp_path / "out", tmp_path / "moved", tmp_path / "o")
+
+
 def test_seven_scenes_holdout_and_errors(generated, tmp_path):
     stats = seven_scenes.main(generated / "7scenes", tmp_path / "out", holdout_every=3, frame_step=2, conf=FAST)
     assert stats.num_test == 6 + 4 and stats.num_train == 4
@@ -110,10 +165,12 @@ def test_twelve_scenes_layout(generated, tmp_path):
     shutil.copytree(generated / "12scenes", scene)
     # 12-Scenes marks tracking failures with INF poses.
     (scene / "data" / "frame-000008.pose.txt").write_text("inf inf inf inf\n" * 4)
-    stats = twelve_scenes.main(scene, tmp_path / "out", conf=FAST)
+    stats = twelve_scenes.main(scene, tmp_path / "out", conf=FAST, depth_maps=True)
     assert stats.num_test == 6 and stats.num_train == 11 and stats.skipped == {"pose contains NaN or INF": 1}
     model = load_reconstruction(tmp_path / "out" / "sfm")
     assert_gt_poses_survive(model, scene)
+    xyz = np.array([p.xyz for p in model.points3D.values()])
+    assert depth_map_agreement(tmp_path / "out" / "stereo" / "depth_maps", model, xyz) > 0.85
     queries = parse_image_list(tmp_path / "out" / "queries_with_intrinsics.txt", with_intrinsics=True)
     assert queries[0][0] == "data/frame-000000.color.jpg"  # sequence0 is the test set
     assert queries[0][1].model.name == "PINHOLE"
@@ -141,3 +198,25 @@ def test_real_7scenes_frames(tmp_path):
     assert depth_agreement(model, scene, name, depth_camera) > 0.8
     image = cv2.imread(str(scene / name))
     assert image.shape == (480, 640, 3)
+
+
+def test_real_7scenes_depth_maps_for_the_sfm_pseudo_ground_truth(tmp_path):
+    scene = shared_dataset("7scenes_redkitchen")
+    model = load_reconstruction(scene / "sfm_pgt")
+    names = sorted(im.name for im in model.images.values())[::20]
+    (tmp_path / "model").mkdir()
+    posed_subset(model, set(names)).write_binary(tmp_path / "model")
+    folder = seven_scenes.write_model_depth_maps(scene, tmp_path / "model", tmp_path / "out")
+    # The Kinect depth, moved into the SfM colour cameras through the dataset's depth-camera poses, agrees with the
+    # SfM points to a few percent (docs/benchmarks.md: 6% median relative error over the 80 mapping frames).
+    errors = []
+    for name in names:
+        image = model.find_image_with_name(name)
+        depth = read_depth_map(depth_map_path(folder, image.name))
+        assert depth.shape == (480, 640) and (depth > 0).mean() > 0.5
+        xy = np.array([p.xy for p in image.points2D if p.has_point3D()])
+        z = transform(matrix_from_rigid(image.cam_from_world()),
+                      np.array([model.points3D[p.point3D_id].xyz for p in image.points2D if p.has_point3D()]))[:, 2]
+        measured = depth[xy[:, 1].astype(int), xy[:, 0].astype(int)]
+        errors.append(np.abs(measured - z)[measured > 0] / z[measured > 0])
+    assert np.median(np.concatenate(errors)) < 0.08

@@ -26,6 +26,7 @@ from sgloc_colmap.io import (
     write_pairs,
     write_poses,
 )
+from sgloc_colmap.io.depth_maps import depth_map_path, find_depth_maps, read_depth_map, write_depth_map
 
 from .conftest import shared_dataset
 
@@ -207,3 +208,29 @@ def test_real_model_loads():
     kitchen = load_reconstruction(shared_dataset("7scenes_redkitchen") / "sfm_pgt")
     assert kitchen.num_points3D() > 0
     assert {c.model.name for c in kitchen.cameras.values()} == {"SIMPLE_RADIAL"}
+
+
+def test_depth_maps_round_trip_in_colmaps_format(tmp_path):
+    depth = np.random.default_rng(0).uniform(0.5, 4.0, (30, 40)).astype(np.float32)
+    depth[0, 0], depth[1, 1], depth[2, 2] = 0.0, np.nan, -1.0
+    path = tmp_path / "stereo" / "depth_maps" / "seq" / "a.png.geometric.bin"
+    write_depth_map(path, depth)
+    assert path.read_bytes().startswith(b"40&30&1&")  # COLMAP's header: width&height&channels&
+    back = read_depth_map(path)
+    assert back.shape == (30, 40) and back[0, 0] == back[1, 1] == back[2, 2] == 0  # no depth
+    np.testing.assert_array_equal(back[3:], depth[3:])
+    assert depth_map_path(tmp_path / "stereo" / "depth_maps", "seq/a.png") == path
+    assert depth_map_path(tmp_path / "stereo" / "depth_maps", "seq/b.png") is None
+    photometric = path.with_name("b.png.photometric.bin")
+    write_depth_map(photometric, depth)
+    assert depth_map_path(tmp_path / "stereo" / "depth_maps", "seq/b.png") == photometric
+    (tmp_path / "sparse").mkdir()
+    assert find_depth_maps(tmp_path / "elsewhere" / "x", tmp_path / "sparse") == tmp_path / "stereo" / "depth_maps"
+    assert find_depth_maps(tmp_path / "elsewhere" / "x") is None
+    cut = tmp_path / "cut.bin"
+    cut.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(InputError, match="cut.bin: a 40x30 depth map takes 4808 bytes, the file has 100"):
+        read_depth_map(cut)
+    (tmp_path / "text.bin").write_text("not a depth map")
+    with pytest.raises(InputError, match="text.bin: not a COLMAP depth map"):
+        read_depth_map(tmp_path / "text.bin")

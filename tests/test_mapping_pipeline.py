@@ -16,9 +16,10 @@ import torch
 
 import sgloc_colmap.mapping.trainer as trainer_module
 from sgloc_colmap.errors import InputError
+from sgloc_colmap.io.depth_maps import write_depth_map
 from sgloc_colmap.mapping import FORMAT_VERSION, SplatMap, add_arguments, main, make_conf, run_from_args
-from sgloc_colmap.mapping.dataset import load_views, select_images
-from sgloc_colmap.mapping.losses import photometric_loss
+from sgloc_colmap.mapping.dataset import load_depth, load_views, resolve_depth_maps, select_images
+from sgloc_colmap.mapping.losses import dense_depth_errors, photometric_loss
 from sgloc_colmap.mapping.ply import read_ply
 from sgloc_colmap.mapping.trainer import Trainer, observed_points
 from sgloc_colmap.render import rasterize
@@ -31,6 +32,7 @@ from .scenes.project import (
     WIDTH,
     build_scene,
     gt_mask_builder,
+    write_depth_maps,
 )
 
 
@@ -98,6 +100,65 @@ def test_sparse_depth_supervision_puts_the_surface_at_the_colmap_points(mapping_
 
     plain, supervised = depth_error(0.0), depth_error(0.5)
     assert observed_points(rec, views) and supervised < 0.8 * plain
+
+
+def test_dense_depth_supervision_fits_the_depth_maps(mapping_project, tmp_path):
+    p = _copy_project(mapping_project, tmp_path)
+    folder = write_depth_maps(p)
+    assert resolve_depth_maps("auto", p["colmap"], p["images"]) == folder
+    rec = pycolmap.Reconstruction(p["colmap"])
+    views = load_views(rec, p["images"], select_images(rec), None, 8, folder)
+    assert all(v.depth is not None and v.depth.shape == (v.height, v.width) for v in views)
+
+    def dense_error(weight: float) -> float:
+        """Median relative error of the rendered depth against the depth maps of the training views."""
+        conf = make_conf("cpu", **{**FAST, "identity": False}, lambda_depth=0.0, lambda_dense_depth=weight)
+        trainer = Trainer(conf, views, rec, tmp_path / str(weight), {})
+        trainer.train()
+        errors = []
+        for v in trainer.train_views:
+            out = trainer.render_view(v)
+            errors.append(dense_depth_errors(out["depth"], out["alpha"], v.depth))
+        return float(torch.cat(errors).median())
+
+    plain, supervised = dense_error(0.0), dense_error(1.0)
+    assert supervised < 0.8 * plain
+
+
+def test_map_with_depth_maps_records_and_evaluates_them(mapping_project, tmp_path, gt_masks):
+    p = _copy_project(mapping_project, tmp_path)
+    folder = write_depth_maps(p)
+    (folder / "view_03.png.geometric.bin").unlink()  # a view without a depth map trains without the term
+    info = main(p["colmap"], p["images"], tmp_path / "map", preset="cpu", **{**FAST, "iterations": 20})
+    assert info["source"]["depth_maps"] == str(folder.resolve()) and info["source"]["num_depth_maps"] == 9
+    assert 0 <= info["evaluation"]["heldout_dense_depth_error"] < 1
+    assert "dense depth" in info["training"]["profile_seconds_per_iteration"]
+    off = main(p["colmap"], p["images"], tmp_path / "off", preset={"preset": "cpu", "depth_maps": None},
+               **{**FAST, "iterations": 2})
+    assert off["source"]["depth_maps"] is None and off["evaluation"]["heldout_dense_depth_error"] is None
+
+
+def test_depth_maps_are_undistorted_and_scaled_like_their_images(tmp_path):
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=80, height=60, params=[70.0, 40.0, 30.0, 0.08])
+    x, y = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
+    plane_depth = 2.0 + 0.01 * x  # a marker that survives the remap: depth grows to the right
+    path = tmp_path / "a.png.geometric.bin"
+    write_depth_map(path, cv2.resize(plane_depth.astype(np.float32), (40, 30),
+                                                      interpolation=cv2.INTER_NEAREST))  # half size, as COLMAP's
+    depth = load_depth(path, camera, 40, 30).numpy()
+    assert depth.shape == (30, 40)
+    # every output depth is one of the input's values (nearest samples: no blend across edges)
+    values = np.unique(cv2.resize(plane_depth.astype(np.float32), (40, 30), interpolation=cv2.INTER_NEAREST))
+    valid = depth > 0
+    assert valid.mean() > 0.8 and np.isin(depth[valid], values).all()
+    # the undistorted centre keeps its depth
+    assert depth[15, 20] == pytest.approx(2.0 + 0.01 * 40, abs=0.03)
+    write_depth_map(path, np.ones((30, 30), np.float32))
+    with pytest.raises(InputError, match="aspect ratio"):
+        load_depth(path, camera, 40, 30)
+    with pytest.raises(InputError, match="not a folder"):
+        resolve_depth_maps(str(tmp_path / "missing"), tmp_path, tmp_path)
+    assert resolve_depth_maps(None, tmp_path, tmp_path) is None
 
 
 def test_map_directory_and_splatmap(built_map, mapping_project):

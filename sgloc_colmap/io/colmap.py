@@ -127,12 +127,14 @@ def _undistortion(model: str, width: int, height: int, params: tuple[float, ...]
     return np.ascontiguousarray(table[..., 0]), np.ascontiguousarray(table[..., 1])
 
 
-def undistort_image(image: np.ndarray, camera: pycolmap.Camera) -> tuple[np.ndarray, pycolmap.Camera]:
+def undistort_image(image: np.ndarray, camera: pycolmap.Camera,
+                    interpolation: int = cv2.INTER_LINEAR) -> tuple[np.ndarray, pycolmap.Camera]:
     """Undistort an image of ``camera`` to its PINHOLE camera (COLMAP's undistorter: the camera of
     :func:`pinhole_camera`, bilinear sampling, black outside the image).
 
     Args:
-        image: HxWx3 uint8 or float32 in [0, 1], of size camera.height x camera.width.
+        image: HxWx3 uint8 or float32 in [0, 1] (or any HxW map), of size camera.height x camera.width.
+        interpolation: OpenCV's; ``cv2.INTER_NEAREST`` for maps that must not blend neighbours (depth).
     Returns:
         (undistorted image of the same dtype, PINHOLE camera).
     """
@@ -141,7 +143,7 @@ def undistort_image(image: np.ndarray, camera: pycolmap.Camera) -> tuple[np.ndar
     if is_pinhole(camera):
         return image, pinhole_camera(camera)
     map_x, map_y = _undistortion(camera.model.name, camera.width, camera.height, tuple(camera.params))
-    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), pinhole_camera(camera)
+    return cv2.remap(image, map_x, map_y, interpolation, borderMode=cv2.BORDER_CONSTANT), pinhole_camera(camera)
 
 
 def registered_images(reconstruction: pycolmap.Reconstruction) -> list[pycolmap.Image]:

@@ -82,16 +82,17 @@ def scaled_size(width: int, height: int, max_side: int | None) -> tuple[int, int
 
 
 def resize_image(
-    image: np.ndarray, camera: pycolmap.Camera | None, width: int, height: int
+    image: np.ndarray, camera: pycolmap.Camera | None, width: int, height: int, interpolation: int | None = None
 ) -> tuple[np.ndarray, pycolmap.Camera | None]:
     """Resize an image to width x height and rescale its camera's intrinsics to match.
 
     The camera is copied: focal lengths and principal point scale per axis, which is exact in the COLMAP
-    pixel convention (pixel centres at +0.5).
+    pixel convention (pixel centres at +0.5). ``interpolation``: OpenCV's (None: area averaging down, bilinear up).
     """
     h0, w0 = image.shape[:2]
     if (w0, h0) != (width, height):
-        interpolation = cv2.INTER_AREA if width < w0 else cv2.INTER_LINEAR
+        if interpolation is None:
+            interpolation = cv2.INTER_AREA if width < w0 else cv2.INTER_LINEAR
         image = cv2.resize(image, (width, height), interpolation=interpolation)
     if camera is not None:
         camera = copy.deepcopy(camera)

@@ -39,6 +39,12 @@ class MappingConf:
     # the surfaces (renders' depth 5-15% short on castle_p19 and 7-Scenes), and lifting keypoints with that depth
     # (the fine stage) inherits the error. 0: off (plain 3DGS).
     lambda_depth: float = 0.0
+    # Dense depth supervision where the project has depth maps (COLMAP's layout, sgloc_colmap.io.depth_maps): the
+    # rendered expected depth against them at every opaque pixel with depth, L1 of the relative error. Views
+    # without a depth map go without.
+    depth_maps: str | None = "auto"  # their folder; "auto": the COLMAP workspace's stereo/depth_maps beside the
+    # model or the images, when there is one; None: off
+    lambda_dense_depth: float = 0.1
     random_background: bool = False
     position_lr_init: float = 1.6e-4  # times the scene extent, as 3DGS
     position_lr_final: float = 1.6e-6
@@ -105,8 +111,9 @@ class MappingConf:
             raise InputError(f"holdout_every must be >= 2, got {self.holdout_every}")
         if self.max_gaussians < 1:
             raise InputError(f"max_gaussians must be >= 1, got {self.max_gaussians}")
-        if self.lambda_depth < 0:
-            raise InputError(f"lambda_depth must be >= 0, got {self.lambda_depth}")
+        if self.lambda_depth < 0 or self.lambda_dense_depth < 0:
+            raise InputError(f"lambda_depth and lambda_dense_depth must be >= 0, got {self.lambda_depth} and "
+                             f"{self.lambda_dense_depth}")
         fractions = {name: getattr(self, name) for name in self.__dataclass_fields__ if name.endswith("_fraction")}
         outside = [f"{name}={value}" for name, value in fractions.items() if not 0 <= value <= 1]
         if outside:
@@ -139,6 +146,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "sh_increase_every_fraction": 0.25,
         # castle_p19 at 1000 iterations: rendered depth 21 % -> 1.6 % off at the held-out views' points (0.1 -> 0.5)
         "lambda_depth": 0.5,
+        # rendered at the queries' resolution without aliasing (2x the map's on castle_p19 / herzjesu_p8): `pnp`
+        # 14.07 -> 7.16 and 3.62 -> 1.86 cm there, RedKitchen unchanged
+        "antialiased": True,
         "densify_from_fraction": 0.05,
         "densify_until_fraction": 0.6,
         "densify_every_iterations": 100,

@@ -1,5 +1,6 @@
 """Training views: the selected registered images, undistorted to PINHOLE and downscaled with consistent
-intrinsics, every n-th one held out for evaluation; all checks on the inputs happen here, before training.
+intrinsics (their dense depth maps, where the project has them, alike), every n-th one held out for evaluation;
+all checks on the inputs happen here, before training.
 """
 
 from __future__ import annotations
@@ -7,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 import torch
@@ -14,7 +16,17 @@ from torch import Tensor
 
 from .. import logger
 from ..errors import InputError
-from ..io import intrinsics_matrix, load_image, matrix_from_rigid, parse_image_list, registered_images, validate_project
+from ..io import (
+    intrinsics_matrix,
+    load_image,
+    matrix_from_rigid,
+    parse_image_list,
+    registered_images,
+    resize_image,
+    undistort_image,
+    validate_project,
+)
+from ..io.depth_maps import depth_map_path, find_depth_maps, read_depth_map
 
 
 @dataclass
@@ -22,7 +34,8 @@ class View:
     """One posed image at training resolution.
 
     ``camera`` is the PINHOLE camera of ``image`` (COLMAP pixel convention), ``cam_from_world`` [4, 4]
-    world-to-camera, ``image`` [H, W, 3] uint8 (kept compact; see :meth:`rgb`).
+    world-to-camera, ``image`` [H, W, 3] uint8 (kept compact; see :meth:`rgb`), ``depth`` [H, W] float32 z-depth
+    from the project's depth map (0: none there) or None without one.
     """
 
     name: str
@@ -31,6 +44,7 @@ class View:
     cam_from_world: np.ndarray
     image: Tensor
     heldout: bool
+    depth: Tensor | None = None
 
     @property
     def width(self) -> int:
@@ -93,22 +107,64 @@ def check_project(reconstruction: pycolmap.Reconstruction, image_dir: Path, imag
         raise InputError("; ".join(problems), model_path)
 
 
-def load_views(reconstruction: pycolmap.Reconstruction, image_dir: Path, images: list[pycolmap.Image],
-               max_side: int | None, holdout_every: int) -> list[View]:
-    """Read, undistort and downscale the images; image i (in name order) is held out when i % holdout_every == 0.
+def resolve_depth_maps(setting: str | None, model_path: Path, image_dir: Path) -> Path | None:
+    """The depth-map folder of ``MappingConf.depth_maps``: "auto" finds a COLMAP workspace's (None if none), a path
+    must be a folder, None is off.
 
     Raises:
-        InputError: an unreadable image, or one whose size differs from its camera's.
+        InputError: a path that is not a folder.
+    """
+    if setting is None:
+        return None
+    if setting == "auto":
+        return find_depth_maps(model_path, image_dir)
+    folder = Path(setting)
+    if not folder.is_dir():
+        raise InputError("depth_maps: not a folder (give COLMAP's stereo/depth_maps, 'auto' or None)", folder)
+    return folder
+
+
+def load_depth(path: Path, camera: pycolmap.Camera, width: int, height: int) -> Tensor:
+    """[height, width] float32 depth of a training view from the depth map of its image (``camera``: the image's
+    camera in the model), brought to the image's size, undistorted and downscaled as the image is, without blending
+    neighbouring depths (nearest samples: a blend across an occlusion edge is a depth on neither surface).
+
+    Raises:
+        InputError: a depth map that is unreadable or not of the image's aspect ratio.
+    """
+    depth = read_depth_map(path)
+    h, w = depth.shape
+    if abs(w * camera.height - h * camera.width) > max(w, h):  # more than one pixel off the image's shape
+        raise InputError(f"depth map is {w}x{h}, its image {camera.width}x{camera.height}: a depth map must have "
+                         "its image's aspect ratio", path)
+    depth, _ = resize_image(depth, None, camera.width, camera.height, cv2.INTER_NEAREST)
+    depth, _ = undistort_image(depth, camera, cv2.INTER_NEAREST)
+    depth, _ = resize_image(depth, None, width, height, cv2.INTER_NEAREST)
+    return torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
+
+
+def load_views(reconstruction: pycolmap.Reconstruction, image_dir: Path, images: list[pycolmap.Image],
+               max_side: int | None, holdout_every: int, depth_dir: Path | None = None) -> list[View]:
+    """Read, undistort and downscale the images (and the depth maps in ``depth_dir`` of those that have one); image
+    i (in name order) is held out when i % holdout_every == 0.
+
+    Raises:
+        InputError: an unreadable image, or one whose size differs from its camera's; an unusable depth map.
     """
     views = []
     for i, im in enumerate(images):
-        pixels, camera = load_image(image_dir / im.name, reconstruction.cameras[im.camera_id], max_side, undistort=True)
+        source_camera = reconstruction.cameras[im.camera_id]
+        pixels, camera = load_image(image_dir / im.name, source_camera, max_side, undistort=True)
         image = torch.from_numpy(np.round(np.clip(pixels, 0, 1) * 255).astype(np.uint8))
+        depth_path = None if depth_dir is None else depth_map_path(depth_dir, im.name)
+        depth = None if depth_path is None else load_depth(depth_path, source_camera, camera.width, camera.height)
         views.append(View(im.name, im.image_id, camera, matrix_from_rigid(im.cam_from_world()), image,
-                          heldout=i % holdout_every == 0))
+                          heldout=i % holdout_every == 0, depth=depth))
     n_held = sum(v.heldout for v in views)
     logger.info(f"Loaded {len(views)} views at {views[0].width}x{views[0].height} "
                 f"({len(views) - n_held} training, {n_held} held out)")
+    if depth_dir is not None:
+        logger.info(f"Dense depth for {sum(v.depth is not None for v in views)} of {len(views)} views from {depth_dir}")
     return views
 
 

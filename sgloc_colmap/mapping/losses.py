@@ -112,6 +112,16 @@ def depth_errors(depth: Tensor, alpha: Tensor, points_cam: Tensor, K: Tensor) ->
     return (sampled[0][opaque] - z[opaque]).abs() / z[opaque]
 
 
+def dense_depth_errors(depth: Tensor, alpha: Tensor, target: Tensor) -> Tensor | None:
+    """Relative errors ``|d - t| / t`` [M] of a rendered depth map ``depth`` [H, W] against a depth map ``target``
+    [H, W] (0: no depth) at the pixels where both have depth (the render's opacity ``alpha`` [H, W] above 0.5),
+    or None when there are none."""
+    valid = (target > 0) & (alpha.detach() > 0.5)
+    if not bool(valid.any()):
+        return None
+    return (depth[valid] - target[valid]).abs() / target[valid]
+
+
 def psnr(pred: Tensor, target: Tensor) -> float:
     """PSNR in dB of images in [0, 1] (any matching shapes); pred is clamped to [0, 1] first."""
     mse = float(((pred.detach().clamp(0.0, 1.0) - target) ** 2).mean())

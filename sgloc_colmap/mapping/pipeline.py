@@ -26,7 +26,7 @@ from ..io import check_writable, load_reconstruction, registered_images
 from ..segmentation import Segmenter, make_segmenter
 from ..threads import limit_threads
 from .config import PRESETS, make_conf
-from .dataset import check_project, load_views, select_images
+from .dataset import check_project, load_views, resolve_depth_maps, select_images
 from .splat_map import CLASSIFIER, FORMAT_VERSION, INSTANCES, MAP_JSON, REFERENCE, SPLATS, reference_model, write_map
 from .trainer import CHECKPOINT, Trainer
 
@@ -105,10 +105,12 @@ def main(
     check_project(reconstruction, images, selected, colmap)
     check_map_dir(out, resume, overwrite)
     segmenter = load_segmenter(conf.segmenter) if conf.identity else None
-    views = load_views(reconstruction, images, selected, conf.max_side, conf.holdout_every)
+    depth_dir = resolve_depth_maps(conf.depth_maps, colmap, images)
+    views = load_views(reconstruction, images, selected, conf.max_side, conf.holdout_every, depth_dir)
     configuration = dataclasses.asdict(conf)
     fingerprint = {"configuration": configuration, "images": [v.name for v in views],
-                   "colmap": str(colmap.resolve()), "num_points3D": reconstruction.num_points3D()}
+                   "colmap": str(colmap.resolve()), "num_points3D": reconstruction.num_points3D(),
+                   "depth_maps": None if depth_dir is None else str(depth_dir.resolve())}
     if overwrite:
         for entry in MAP_ENTRIES:
             path = out / entry
@@ -127,7 +129,9 @@ def main(
         "created_by": f"sgloc_colmap {__version__}",
         "source": {"colmap": str(colmap.resolve()), "images": str(images.resolve()),
                    "num_registered": len(registered_images(reconstruction)),
-                   "num_points3D": reconstruction.num_points3D()},
+                   "num_points3D": reconstruction.num_points3D(),
+                   "depth_maps": fingerprint["depth_maps"],
+                   "num_depth_maps": sum(v.depth is not None for v in views)},
         "preset": preset if isinstance(preset, str) else preset.get("preset", "custom") if isinstance(preset, dict)
         else "custom",
         "configuration": configuration,
@@ -146,6 +150,7 @@ def main(
         },
         "evaluation": {"heldout_psnr": evaluation["psnr"], "heldout_ssim": evaluation["ssim"],
                        "heldout_depth_error": evaluation["depth_error"],
+                       "heldout_dense_depth_error": evaluation["dense_depth_error"],
                        "num_heldout": evaluation["num_views"], "per_view": evaluation["per_view"]},
         "instances": {"count": len(table), "num_classes": len(lut),
                       "gaussians_with_instance": int((ids > 0).sum())},

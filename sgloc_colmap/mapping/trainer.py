@@ -34,7 +34,7 @@ from .densify import DensityControl, reset_opacities
 from .gaussians import GaussianModel, init_params, scene_extent, sh_to_rgb0
 from .identity import IdentityClassifier, identity_loss, knn_kl_loss
 from .instances import assign_instances, class_to_instance, clean_instances, instance_table
-from .losses import depth_errors, photometric_loss, psnr, sparse_depth_loss, ssim
+from .losses import dense_depth_errors, depth_errors, photometric_loss, psnr, sparse_depth_loss, ssim
 from .masks import build_instance_masks, load_masks, save_masks
 from .rendering import frustum_cull, render
 
@@ -196,6 +196,13 @@ class Trainer:
                 (c.lambda_depth * depth_loss).backward()
                 total = total + c.lambda_depth * depth_loss.detach()
             clock.lap("depth")
+        if view.depth is not None and c.lambda_dense_depth > 0:
+            errors = dense_depth_errors(images["depth"], images["alpha"], view.depth.to(self.device))
+            if errors is not None:
+                loss = c.lambda_dense_depth * errors.mean()
+                loss.backward()
+                total = total + loss.detach()
+            clock.lap("dense depth")
         if with_identity:
             labels = self.masks[view.name].to(self.device, torch.int64)
             loss = c.lambda_identity * identity_loss(images["identity"], labels, self.classifier)
@@ -282,16 +289,22 @@ class Trainer:
     def evaluate(self, views: list[View] | None = None) -> dict[str, Any]:
         """Mean PSNR / SSIM of (by default the held-out) views, the median relative error of their rendered depth
         at the COLMAP points they observe ("depth_error": what lifting a keypoint with the render's depth
-        inherits; None without points), and the same per view."""
+        inherits; None without points) and against their depth maps ("dense_depth_error"; None without), and
+        the same per view."""
         views = self.heldout_views if views is None else views
         points = observed_points(self.reconstruction, views)
-        rows, errors = [], []
+        rows, errors, dense = [], [], []
         for view in views:
             out = self.render_view(view)
             pred = out["rgb"].clamp(0, 1)
             target = view.rgb().to(pred.device)
             row = {"name": view.name, "psnr": psnr(pred, target), "ssim": float(ssim(pred, target)),
-                   "depth_error": None}
+                   "depth_error": None, "dense_depth_error": None}
+            view_dense = None if view.depth is None else dense_depth_errors(
+                out["depth"], out["alpha"], view.depth.to(pred.device))
+            if view_dense is not None:
+                row["dense_depth_error"] = float(view_dense.median())
+                dense.append(view_dense)
             if view.name in points:
                 viewmat = view.viewmat().to(pred.device)
                 cam = points[view.name].to(pred.device) @ viewmat[:3, :3].T + viewmat[:3, 3]
@@ -301,9 +314,9 @@ class Trainer:
                     errors.append(view_errors)
             rows.append(row)
         mean = (lambda k: float(np.mean([r[k] for r in rows]))) if rows else (lambda k: None)
-        depth_error = float(torch.cat(errors).median()) if errors else None
-        return {"psnr": mean("psnr"), "ssim": mean("ssim"), "depth_error": depth_error, "num_views": len(rows),
-                "per_view": rows}
+        depth_error, dense_error = (float(torch.cat(parts).median()) if parts else None for parts in (errors, dense))
+        return {"psnr": mean("psnr"), "ssim": mean("ssim"), "depth_error": depth_error,
+                "dense_depth_error": dense_error, "num_views": len(rows), "per_view": rows}
 
     def instances(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[dict]]:
         """(instance ids [N], confidence [N], class_to_instance [C], instance table) of the trained Gaussians."""
@@ -327,6 +340,9 @@ class Trainer:
             "iteration": self.iteration, "elapsed": self.elapsed, "running": self.running,
             "densify_totals": self.densify_totals, "fingerprint": self.fingerprint,
             "model": self.model.state_dict(), "density": self.density.state_dict(),
+            # the filter of the last densification, not of the Gaussians' current positions: a resumed run
+            # renders exactly as the uninterrupted one
+            "filter_3d": self.model.filter_3d,
             "identity_started": self.masks is not None,
             "classifier": None if self.classifier is None else {
                 "num_classes": self.classifier.num_classes, "state": self.classifier.state_dict(),
@@ -352,7 +368,9 @@ class Trainer:
             raise InputError("the checkpoint was made with different settings (" + "; ".join(differing)
                              + "): resume with the original ones or start again with --overwrite", path)
         self.model = GaussianModel.from_state_dict(state["model"], self.conf)
-        self.update_filter()
+        self.model.filter_3d = state.get("filter_3d")
+        if self.model.filter_3d is None:
+            self.update_filter()
         self.density.load_state_dict(state["density"])
         if state["identity_started"]:
             masks = load_masks(self.map_dir / "masks", [v.name for v in self.train_views])

@@ -11,6 +11,7 @@ import pycolmap
 import torch
 
 from sgloc_colmap.io import rigid_from_matrix, write_image
+from sgloc_colmap.io.depth_maps import write_depth_map
 from sgloc_colmap.render import rasterize
 
 WIDTH, HEIGHT, FOCAL = 64, 48, 60.0
@@ -99,6 +100,26 @@ def write_project(root: Path, seed: int = 0) -> dict:
     (root / "sparse").mkdir()
     reconstruction.write_text(root / "sparse")
     return {"colmap": root / "sparse", "images": root / "images", "gt": gt}
+
+
+def write_depth_maps(project: dict, seed: int = 0) -> Path:
+    """The ground-truth z-depth of every view of ``write_project(root, seed)``'s project, as COLMAP depth maps in
+    ``root/stereo/depth_maps`` (where a COLMAP dense workspace keeps them); the folder."""
+    scene = build_scene(np.random.default_rng(seed))
+    rec = pycolmap.Reconstruction(project["colmap"])
+    n = len(scene["means"])
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1
+    K = torch.tensor([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1]], dtype=torch.float32)
+    folder = project["colmap"].parent / "stereo" / "depth_maps"
+    for image in rec.images.values():
+        viewmat = torch.tensor(image.cam_from_world().matrix(), dtype=torch.float32)
+        viewmat = torch.cat([viewmat, torch.tensor([[0.0, 0, 0, 1]])])
+        depth, alpha, _ = rasterize(scene["means"], quats, scene["scales"], torch.full((n,), 0.9), scene["rgb"],
+                                    viewmat[None], K[None], WIDTH, HEIGHT, render_mode="ED")
+        depth = torch.where(alpha[0, ..., 0] > 0.5, depth[0, ..., 0], torch.zeros(()))
+        write_depth_map(folder / f"{image.name}.geometric.bin", depth.numpy())
+    return folder
 
 
 def gt_mask_builder(gt: dict[str, np.ndarray]):
