@@ -40,6 +40,7 @@ from .rgbd_model import (
 
 RGB_FOCAL, RGB_CENTER, REFERENCE_SIZE = 525.0, (320.0, 240.0), (640, 480)
 DEPTH_K_DEFAULT = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
+DEPTH_INTRINSICS = "camera-intrinsics.txt"  # the depth camera's, in the scene folder
 
 
 def read_split(path: Path) -> list[str] | None:
@@ -165,7 +166,7 @@ def main(
     test_seqs = read_split(scene_dir / "TestSplit.txt") or []
     if not test_seqs and holdout_every is None:
         logger.warning(f"{scene_dir / 'TestSplit.txt'} not found and no --holdout-every: no test frames")
-    depth_K = depth_intrinsics(scene_dir)
+    depth_K = read_intrinsics_file(scene_dir / DEPTH_INTRINSICS)
     stats = ConversionStats()
     pgt_poses = read_pgt(list(pgt or []))
     train = load_frames(scene_dir, train_seqs, stats, focal, principal_point, pgt_poses, need_depth=True)
@@ -175,21 +176,18 @@ def main(
         train = [f for i, f in enumerate(train) if (i + 1) % holdout_every != 0]
     train = train[::frame_step]
     if depth_K is None:
-        depth_K = default_depth_intrinsics(train[0].depth_path) if train else DEPTH_K_DEFAULT.copy()
+        depth_K = default_depth_intrinsics(train[0].depth_path if train else None)
     return write_benchmark(out_dir, train, test, depth_K, conf, stats, str(scene_dir), depth_maps)
 
 
-def depth_intrinsics(scene_dir: Path) -> np.ndarray | None:
-    """The depth camera's 3x3 matrix from the scene's ``camera-intrinsics.txt``, or None when it has none."""
-    return read_intrinsics_file(scene_dir / "camera-intrinsics.txt")
-
-
-def default_depth_intrinsics(depth_path: Path) -> np.ndarray:
-    """585 / (320, 240) at 640x480, scaled to the size of the depth image ``depth_path``."""
-    h, w = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).shape[:2]
+def default_depth_intrinsics(depth_path: Path | None) -> np.ndarray:
+    """The depth camera of a scene without ``camera-intrinsics.txt``: 585 / (320, 240) at 640x480, scaled to the
+    size of the depth image ``depth_path`` (as is without one)."""
     depth_K = DEPTH_K_DEFAULT.copy()
-    depth_K[0] *= w / REFERENCE_SIZE[0]
-    depth_K[1] *= h / REFERENCE_SIZE[1]
+    if depth_path is not None:
+        h, w = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).shape[:2]
+        depth_K[0] *= w / REFERENCE_SIZE[0]
+        depth_K[1] *= h / REFERENCE_SIZE[1]
     return depth_K
 
 
@@ -207,7 +205,7 @@ def write_model_depth_maps(scene_dir: Path, model_dir: Path, out_dir: Path,
     if not scene_dir.is_dir():
         raise InputError("scene folder not found", scene_dir)
     model = load_reconstruction(model_dir)
-    depth_K = depth_intrinsics(scene_dir)
+    depth_K = read_intrinsics_file(scene_dir / DEPTH_INTRINSICS)
     frames, stats = [], ConversionStats()
     for image in sorted(model.images.values(), key=lambda im: im.name):
         stem = scene_dir / frame_key(image.name)

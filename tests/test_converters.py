@@ -145,7 +145,7 @@ def test_seven_scenes_depth_maps_reach_the_colour_camera(generated, tmp_path):
     # as if depth and colour were registered: the depth lands in the moved cameras unmoved, and disagrees
     frames = [RGBDFrame(im.name, scene / im.name, scene / im.name.replace(".color.png", ".depth.png"),
                         matrix_from_rigid(im.cam_from_world()), im.camera) for im in moved.images.values()]
-    depth_K = seven_scenes.depth_intrinsics(scene)
+    depth_K = seven_scenes.read_intrinsics_file(scene / seven_scenes.DEPTH_INTRINSICS)
     depth_K = seven_scenes.default_depth_intrinsics(frames[0].depth_path) if depth_K is None else depth_K
     unmoved = write_depth_maps(tmp_path / "unmoved", frames, depth_K, DepthModelConf())
     assert depth_map_agreement(unmoved, moved, xyz) < 0.5

@@ -140,15 +140,15 @@ def test_map_with_depth_maps_records_and_evaluates_them(mapping_project, tmp_pat
 
 def test_depth_maps_are_undistorted_and_scaled_like_their_images(tmp_path):
     camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=80, height=60, params=[70.0, 40.0, 30.0, 0.08])
-    x, y = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
-    plane_depth = 2.0 + 0.01 * x  # a marker that survives the remap: depth grows to the right
+    x = np.tile(np.arange(80) + 0.5, (60, 1))
+    plane_depth = (2.0 + 0.01 * x).astype(np.float32)  # a marker that survives the remap: depth grows to the right
+    half = cv2.resize(plane_depth, (40, 30), interpolation=cv2.INTER_NEAREST)  # half size, as COLMAP's can be
     path = tmp_path / "a.png.geometric.bin"
-    write_depth_map(path, cv2.resize(plane_depth.astype(np.float32), (40, 30),
-                                                      interpolation=cv2.INTER_NEAREST))  # half size, as COLMAP's
+    write_depth_map(path, half)
     depth = load_depth(path, camera, 40, 30).numpy()
     assert depth.shape == (30, 40)
     # every output depth is one of the input's values (nearest samples: no blend across edges)
-    values = np.unique(cv2.resize(plane_depth.astype(np.float32), (40, 30), interpolation=cv2.INTER_NEAREST))
+    values = np.unique(half)
     valid = depth > 0
     assert valid.mean() > 0.8 and np.isin(depth[valid], values).all()
     # the undistorted centre keeps its depth

@@ -368,9 +368,7 @@ class Trainer:
             raise InputError("the checkpoint was made with different settings (" + "; ".join(differing)
                              + "): resume with the original ones or start again with --overwrite", path)
         self.model = GaussianModel.from_state_dict(state["model"], self.conf)
-        self.model.filter_3d = state.get("filter_3d")
-        if self.model.filter_3d is None:
-            self.update_filter()
+        self.model.filter_3d = state["filter_3d"]
         self.density.load_state_dict(state["density"])
         if state["identity_started"]:
             masks = load_masks(self.map_dir / "masks", [v.name for v in self.train_views])
