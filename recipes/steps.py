@@ -57,8 +57,9 @@ def build_map(model_dir: Path, image_dir: Path, map_dir: Path, preset: str = "cp
     from sgloc_colmap import build_map as sgloc_map
 
     resume = (map_dir / MAP_JSON).is_file() or (map_dir / "checkpoints" / "last.pt").is_file()
-    sgloc_map.main(model_dir, image_dir, map_dir, preset=preset, max_side=max_side, iterations=iterations,
-                   every=every, resume=resume, overwrite=not resume and map_dir.exists(), **(overrides or {}))
+    fields = {"max_side": max_side, "iterations": iterations, **(overrides or {})}  # an override wins
+    sgloc_map.main(model_dir, image_dir, map_dir, preset=preset, every=every, resume=resume,
+                   overwrite=not resume and map_dir.exists(), **fields)
     return map_dir
 
 

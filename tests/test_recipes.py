@@ -145,6 +145,16 @@ def test_build_map_resumes_and_skips_what_exists(tmp_path, monkeypatch):
     assert len(calls) == 5  # complete: skipped
 
 
+def test_build_map_overrides_win_over_its_own_arguments(tmp_path, monkeypatch):
+    import sgloc_colmap.build_map as sgloc_map
+
+    calls = []
+    monkeypatch.setattr(sgloc_map, "main", lambda *a, **k: calls.append(k))
+    steps.build_map(tmp_path / "sfm", tmp_path / "images", tmp_path / "map", iterations=1000, max_side=384,
+                    overrides={"max_side": 640, "lambda_depth": 0.1})
+    assert (calls[0]["max_side"], calls[0]["iterations"], calls[0]["lambda_depth"]) == (640, 1000, 0.1)
+
+
 def test_localize_resumes_partial_results_and_skips_complete_ones(tmp_path, monkeypatch):
     camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=64, height=48, params=[50.0, 32.0, 24.0])
     queries = tmp_path / "queries.txt"

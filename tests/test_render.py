@@ -70,6 +70,18 @@ def test_forward_parity(n, width, height, channels, cameras):
     assert torch.equal(m_cpu["isect_offsets"], m_ref["isect_offsets"])
 
 
+@pytest.mark.parametrize("mode", ["classic", "antialiased"])
+def test_render_without_gradients_is_the_training_forward(mode):
+    # the no-gradient kernel (vectorised over 4x4 pixel blocks) against the one whose per-pixel cache the backward
+    # pass reads: image sides that are not multiples of the block or the tile, two cameras, 19 channels
+    scene = random_scene(1500, 97, 71, channels=19, n_cameras=2, seed=5)
+    (c_image, a_image, _), _ = _render(scene, "cpu", rasterize_mode=mode)
+    (c_train, a_train, _), _ = _render(scene, "cpu", requires_grad=True, rasterize_mode=mode)
+    assert (c_image - c_train.detach()).abs().max() < 1e-6
+    assert (a_image - a_train.detach()).abs().max() < 1e-6
+    assert a_image.mean() > 0.5
+
+
 @pytest.mark.parametrize("mode", ["D", "ED", "RGB+D", "RGB+ED"])
 def test_depth_modes_parity(mode):
     scene = random_scene(300, 40, 30, seed=3)
