@@ -85,6 +85,14 @@ def _bin(rects: np.ndarray, order: np.ndarray, n_per_cam: int, n_tiles: int, n_c
     return offsets, flat_ids
 
 
+@njit(cache=True, inline="always")
+def _tile_bounds(t, n_tiles, tile_width, tile_size, width, height):
+    """Camera and pixel range [x_start, x_stop) x [y_start, y_stop) of flat tile index t."""
+    x_start = (t % n_tiles) % tile_width * tile_size
+    y_start = (t % n_tiles) // tile_width * tile_size
+    return t // n_tiles, x_start, y_start, min(x_start + tile_size, width), min(y_start + tile_size, height)
+
+
 # Rows of the per-tile structure-of-arrays buffer filled by ``_gather``; block shortlists copy the first six.
 X, Y, A, B, C, THR, OPACITY = range(7)
 
@@ -201,11 +209,7 @@ def _forward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, heigh
     for q in prange(tile_order.shape[0]):
         acc = np.empty(d)
         t = tile_order[q]
-        cam = t // n_tiles
-        x_start = (t % n_tiles) % tile_width * tile_size
-        y_start = (t % n_tiles) // tile_width * tile_size
-        x_stop = min(x_start + tile_size, width)
-        y_stop = min(y_start + tile_size, height)
+        cam, x_start, y_start, x_stop, y_stop = _tile_bounds(t, n_tiles, tile_width, tile_size, width, height)
         g, box, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
         n = box.shape[0]
         cacheable = n <= HIT_MAX_TILE
@@ -262,11 +266,7 @@ def _forward_image(xy, conic, color, opac, offsets, flat_ids, tile_order, width,
     npx = BLOCK * BLOCK
     for q in prange(tile_order.shape[0]):
         t = tile_order[q]
-        cam = t // n_tiles
-        x_start = (t % n_tiles) % tile_width * tile_size
-        y_start = (t % n_tiles) // tile_width * tile_size
-        x_stop = min(x_start + tile_size, width)
-        y_stop = min(y_start + tile_size, height)
+        cam, x_start, y_start, x_stop, y_stop = _tile_bounds(t, n_tiles, tile_width, tile_size, width, height)
         g, box, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
         n = box.shape[0]
         blist, blk = np.empty(n, np.int64), np.empty((OPACITY, n))
@@ -321,11 +321,7 @@ def _backward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, heig
         buf = grads[numba.get_thread_id()]  # private to this thread: no atomics needed
         vc = np.empty(d)
         t = tile_order[q]
-        cam = t // n_tiles
-        x_start = (t % n_tiles) % tile_width * tile_size
-        y_start = (t % n_tiles) // tile_width * tile_size
-        x_stop = min(x_start + tile_size, width)
-        y_stop = min(y_start + tile_size, height)
+        cam, x_start, y_start, x_stop, y_stop = _tile_bounds(t, n_tiles, tile_width, tile_size, width, height)
         g, box, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
         n = box.shape[0]
         blist, blk = np.empty(n, np.int64), np.empty((OPACITY, n))
