@@ -16,7 +16,7 @@ Only the 2D part runs here (projection stays in PyTorch, so camera gradients com
    ``_forward_image`` instead: per 4x4 block, each shortlisted Gaussian is evaluated at the block's 16 pixels at
    once, a branch-free loop over the pixels that the compiler turns into SIMD (the per-pixel selection cannot be
    vectorised), with ``exp`` as a polynomial (:func:`_exp_neg`; libm's ``exp`` is a call that blocks it). The same
-   compositing decisions, 1.45x faster on a 640x480 render; the result differs from ``_forward``'s by ~1e-12.
+   compositing decisions; the colours differ from ``_forward``'s by less than 1e-9.
 4. ``_backward``: walks each pixel's contributors back to front (from that cache, or by redoing the selection
    where it overflowed), undoing the transmittance (``T_i = T_{i+1} / (1 - alpha_i)``) and accumulating
    gradients of means2d, conics, opacities and colours.
@@ -248,7 +248,7 @@ def _forward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, heigh
 @njit(cache=True, inline="always")
 def _exp_neg(sigma):
     """exp(-sigma) for 0 <= sigma <= 6 (alpha >= 1/255 needs sigma <= log(255)): the degree-9 Taylor polynomial of
-    exp(-sigma / 16), raised to the 16th power; relative error below 1e-10 there."""
+    exp(-sigma / 16), raised to the 16th power; relative error below 4e-10 there."""
     x = -sigma * 0.0625
     p = 1.0 + x * (1.0 + x * (1.0 / 2.0 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x * (1.0 / 120.0 + x * (
         1.0 / 720.0 + x * (1.0 / 5040.0 + x * (1.0 / 40320.0 + x * (1.0 / 362880.0)))))))))
