@@ -169,12 +169,14 @@ def query_profile(logs: dict[str, Any]) -> dict[str, float]:
 
 
 def print_profiles(rows: list[tuple[str, str, dict]]) -> None:
-    """The per-step profile of each sgloc row (milliseconds per query)."""
+    """The per-step profile of each sgloc row (milliseconds per query), and the seconds its batch spent loading
+    before the first query (rows computed in this run)."""
     for dataset, method, row in rows:
         profile = row.get("profile")
         if profile:
             steps_text = ", ".join(f"{part} {1000 * seconds:.0f}" for part, seconds in profile.items())
-            print(f"- {dataset}, {method} (ms / query): {steps_text}")
+            loading = f"; loading {row['loading']:.1f} s, once" if "loading" in row else ""
+            print(f"- {dataset}, {method} (ms / query{loading}): {steps_text}")
 
 
 def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_test: Path, topk: int | None,
@@ -183,6 +185,7 @@ def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_tes
     suffix = "".join(f"_{part}" for part in (f"threads-{threads}" if threads is not None else "", tag) if part)
     results = work / f"results_sgloc_{mode}_{queries.stem}{suffix}.txt"
     conf = {"preset": mode, **({} if threads is None else {"num_threads": threads})}  # the mode's preset as is
+    fresh = not results.is_file()  # a whole batch in this call (not a resumed or a skipped one)
     start = time.perf_counter()
     steps.localize(prepared.map_dir, queries, prepared.images, results, make_conf(mode).refine, topk, conf=conf)
     wall = time.perf_counter() - start
@@ -190,7 +193,11 @@ def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_tes
     logs = read_logs(results)
     stages = mean_stages(logs)
     stages.setdefault("total", wall / max(metrics["num_images"], 1))
-    return {"metrics": metrics, "stages": stages, "profile": query_profile(logs)}
+    row = {"metrics": metrics, "stages": stages, "profile": query_profile(logs)}
+    if fresh:
+        # what the batch spent outside its queries: loading the map, the retrieval model and the networks
+        row["loading"] = wall - sum(e["timings"]["total"] for e in logs["loc"].values() if "timings" in e)
+    return row
 
 
 @contextlib.contextmanager

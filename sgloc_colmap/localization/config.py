@@ -66,8 +66,8 @@ class LocalizerConf:
     accept_psnr_gain: float = 0.0  # ... and its refined render beats its coarse render by at least this (dB)
     min_inliers: int = 12  # a PnP pose with fewer inliers is a failure
     # PnP refinement (see :mod:`.pnp`)
-    pnp_iterations: int = 3  # render -> match (or track) -> lift -> PnP rounds, each from the new pose (a fourth
-    # moves RedKitchen's median by less than its query-to-query spread)
+    pnp_iterations: int = 2  # render -> match (or track) -> lift -> PnP rounds, each from the new pose (on the
+    # anti-aliased maps a second tracking round moves no dataset's median beyond its spread, and costs a render)
     pnp_max_error: float = 3.0  # RANSAC threshold, pixels of the working resolution
     max_match_rounds: int = 2  # matcher rounds allowed before one reaches min_inliers
     pnp_track: bool = True  # rounds after the first track render corners by Lucas-Kanade instead of matching
@@ -174,12 +174,12 @@ class LocalizerConf:
 PRESETS: dict[str, dict[str, Any]] = {
     "pnp": {"refine": "pnp"},
     "pnp+icomma": {"refine": "pnp", "pnp_icomma_steps": 20},
-    # the photo finish re-estimates the pose from the photos: two render rounds guide it as well as four
-    "pnp+photos": {"refine": "pnp", "photos": 3, "pnp_iterations": 2},
+    "pnp+photos": {"refine": "pnp", "photos": 3},
     # DISK + LightGlue against the renders and the photos (these through the source model as is: one triangulated
-    # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at 5-7x the time
+    # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at 5-10x the time; its
+    # second tracking round puts 15 of RedKitchen's 20 queries closer (the same median)
     "pnp+photos-disk": {"refine": "pnp", "photos": 3, "features": "disk+lightglue", "accept_inliers": 50,
-                        "photo_features": None},
+                        "photo_features": None, "pnp_iterations": 3},
     "icomma": {"refine": "icomma"},
     "none": {"refine": "none"},
     "coarse": {"refine": "none", "filter": False},  # retrieval's top-1 pose, no rendering at all
