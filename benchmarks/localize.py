@@ -195,7 +195,8 @@ def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_tes
     stages.setdefault("total", wall / max(metrics["num_images"], 1))
     row = {"metrics": metrics, "stages": stages, "profile": query_profile(logs)}
     if fresh:
-        # what the batch spent outside its queries: loading the map, the retrieval model and the networks
+        # what the batch spent outside its queries: loading the map and the retrieval model (the networks load
+        # inside the first query)
         row["loading"] = wall - sum(e["timings"]["total"] for e in logs["loc"].values() if "timings" in e)
     return row
 
