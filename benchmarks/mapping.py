@@ -14,6 +14,7 @@ Scenes:
 - ``castle``: ../shared/datasets/castle_p19 (19 photos, GT poses), points from known-pose triangulation
   (data_tools.triangulation, cached in the work folder), mapped at 384x256.
 
+Every 8th view of each scene is held out (``holdout_every``; maps built to localize in train on every view).
 Each map is built in a fresh process (``sgloc_colmap.mapping.main``), so peak memory is that run's own.
 
     python -m benchmarks.mapping [--scenes demo castle] [--preset cpu] [--every 3] [--demo-iterations 1000]
@@ -36,6 +37,7 @@ from sgloc_colmap.conf import parse_assignments
 
 ROOT = Path(__file__).resolve().parents[1]
 CASTLE = ROOT.parent / "shared" / "datasets" / "castle_p19"
+HOLDOUT_EVERY = 8  # every 8th view held out (the maps that localize train on all; --set holdout_every=N overrides)
 
 def _mapping_run(args: dict) -> dict:
     """``mapping.main(**args)``'s map.json with the run's CPU seconds and its process's peak memory."""
@@ -123,7 +125,8 @@ def main() -> None:
             run = {"max_side": 384, "iterations": args.iterations}
         map_dir = work / f"map_{scene}"
         info, wall = build_map({"colmap": str(model), "images": str(images), "out": str(map_dir),
-                                "preset": args.preset, "overwrite": True, **run, **overrides})
+                                "preset": args.preset, "overwrite": True, "holdout_every": HOLDOUT_EVERY, **run,
+                                **overrides})
         miou = identity_miou(map_dir, images) if scene == "demo" else None
         rows.append((scene, info, wall, miou))
 

@@ -52,6 +52,7 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     (lambda: mapping_conf("cpu", iterations=2.5), "'iterations' expects int"),
     (lambda: mapping_conf("cpu", densify_until_fraction=1.5), "fractions of the run must be in \\[0, 1\\]"),
     (lambda: mapping_conf("cpu", densify_every_iterations=0), "periods in iterations must be >= 1"),
+    (lambda: mapping_conf("cpu", holdout_every=1), r"holdout_every must be 0 \(no held-out views\) or >= 2"),
     (lambda: make_submap_conf({"side": -1}), "submap side must be > 0"),
     (lambda: make_retrieval_conf("fast"), "unknown retrieval preset 'fast'"),
     (lambda: AssociationConf.from_any({"thresholds": [2.0]}), "association thresholds"),

@@ -19,6 +19,7 @@ from sgloc_colmap.io import matrix_from_rigid, rigid_from_matrix
 from sgloc_colmap.localization import Frame, Localizer, LocalizerConf, keep_mask, make_conf, refine_icomma, refine_pnp
 from sgloc_colmap.localization import localizer as localizer_module
 from sgloc_colmap.localization.geometry import apply_increment, lift, project
+from sgloc_colmap.localization.pnp import matched_exposure
 from sgloc_colmap.localization.rendering import render_numpy
 from sgloc_colmap.mapping import SplatMap
 from sgloc_colmap.threads import limit_threads
@@ -86,6 +87,36 @@ def test_pnp_recovers_a_perturbed_pose(splat_map):
     assert result.success, result.reason
     assert result.num_inliers >= 50 and result.inlier_mask.sum() == result.num_inliers
     assert t1 < 0.01 and r1 < 0.3, (t0, r0, t1, r1)
+
+
+def test_matched_exposure_gives_the_render_the_querys_grey_levels():
+    rng = np.random.default_rng(0)
+    source = rng.integers(20, 200, size=(40, 60)).astype(np.uint8)
+    target = np.clip(0.6 * source + 40 + rng.normal(0, 2, source.shape), 0, 255).astype(np.uint8)
+    mask = np.zeros(source.shape, dtype=bool)
+    mask[5:35, 10:50] = True
+    out = matched_exposure(source, target, mask)
+    assert out.dtype == np.uint8 and out.shape == source.shape
+    assert abs(out[mask].mean() - target[mask].mean()) < 0.5
+    assert abs(out[mask].std() - target[mask].std()) < 0.5
+    assert np.abs(out.astype(float) - (0.6 * source + 40)).max() <= 3  # one affine map for every pixel
+    assert matched_exposure(source, target, np.zeros_like(mask)) is source
+
+
+def test_pnp_tracks_a_query_of_another_exposure(splat_map):
+    image, gt = query(splat_map, 2.5)
+    darker = np.clip(0.55 * image + 0.02, 0.0, 1.0).astype(np.float32)  # the query's camera exposed for less
+    start = perturb(gt, 0.08, 4.0, seed=1)
+    frame = Frame(darker, camera())
+    matched = refine_pnp(splat_map, frame, start, make_conf())
+    as_rendered = refine_pnp(splat_map, frame, start, make_conf(match_exposure=False))
+    assert matched.success and as_rendered.success
+    t_matched, r_matched = errors(matched.cam_from_world, gt)
+    t_rendered, r_rendered = errors(as_rendered.cam_from_world, gt)
+    assert t_matched < 0.01 and r_matched < 0.3, (t_matched, r_matched)
+    # the tracks hold where the render's grey levels are the query's (455 inliers against 28)
+    assert matched.num_inliers > 4 * as_rendered.num_inliers, (matched.num_inliers, as_rendered.num_inliers)
+    assert t_matched < 0.2 * t_rendered, (t_matched, t_rendered, r_matched, r_rendered)
 
 
 def test_icomma_reduces_the_pose_error(splat_map):

@@ -398,6 +398,7 @@ def test_views_are_undistorted_and_scaled(mapping_project, tmp_path):
     views = load_views(rec, p["images"], select_images(rec, every=3), 32, 8)
     assert [v.name for v in views] == ["view_00.png", "view_03.png", "view_06.png", "view_09.png"]
     assert [v.heldout for v in views] == [True, False, False, False]
+    assert not any(v.heldout for v in load_views(rec, p["images"], select_images(rec, every=3), 32, 0))
     for view in views:
         assert view.camera.model.name == "PINHOLE" and max(view.width, view.height) == 32
         assert view.image.shape == (view.height, view.width, 3) and view.image.dtype == torch.uint8

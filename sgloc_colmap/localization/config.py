@@ -73,6 +73,8 @@ class LocalizerConf:
     pnp_track: bool = True  # rounds after the first track render corners by Lucas-Kanade instead of matching
     track_points: int = 1000  # corners tracked per round
     track_consistency_px: float = 0.5  # forward-backward tracking error allowed (pixels)
+    match_exposure: bool = True  # Lucas-Kanade (tracking rounds, sub-pixel step) sees the render at the query's
+    # exposure: its grey levels given the query's mean and spread (pnp.matched_exposure)
     pnp_converged: float = 1e-4  # stop iterating when the pose moves less (radians + relative translation)
     min_alpha: float = 0.95  # lift only keypoints where the render is opaque ...
     max_depth_jump: float = 0.05  # ... and the depth varies by less than this fraction over the 3x3 pixels around

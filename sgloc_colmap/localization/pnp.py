@@ -87,16 +87,37 @@ def _lucas_kanade(source: np.ndarray, target: np.ndarray, points: np.ndarray, gu
     return tracked.reshape(-1, 2).astype(np.float64) + 0.5, status.reshape(-1) == 1
 
 
+def matched_exposure(source: np.ndarray, target: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``source`` (uint8 grey: the render) with the mean and the standard deviation of ``target`` (uint8 grey: the
+    query) over ``mask`` [H, W] bool, the render's opaque pixels.
+
+    The map renders the average exposure of its photos; the query has its own (auto-exposure, light), and
+    Lucas-Kanade assumes the brightness constant between the two. The spread is matched rather than ``target ~ a
+    source + b`` fitted by least squares: the images are not aligned to the pixel yet, and least squares then shrinks
+    the gain (errors in both variables).
+    """
+    if not mask.any():
+        return source
+    s, t = source[mask].astype(np.float64), target[mask].astype(np.float64)
+    gain = t.std() / max(s.std(), 1e-6)
+    return np.clip(np.round(gain * source + (t.mean() - gain * s.mean())), 0, 255).astype(np.uint8)
+
+
 def subpixel(render: np.ndarray, query: np.ndarray, render_points: np.ndarray, query_points: np.ndarray,
-             max_shift: float) -> np.ndarray:
+             max_shift: float, exposure: bool = True) -> np.ndarray:
     """Query keypoints [M, 2] of matches, moved to where Lucas-Kanade tracks the render's keypoints.
 
     Detectors place keypoints on the pixel grid, so once the render is close to the query both images yield the
     same grid positions and PnP stops improving within half a pixel. Tracking each render keypoint's patch into
     the query (starting from its matched keypoint) gives sub-pixel positions; a track that fails or moves farther
-    than ``max_shift`` pixels from the matched keypoint keeps the keypoint.
+    than ``max_shift`` pixels from the matched keypoint keeps the keypoint. With ``exposure``, the render first
+    takes the query's exposure (:func:`matched_exposure`, over its non-black pixels: the renders' background is
+    black).
     """
-    tracked, ok = _lucas_kanade(_gray(render), _gray(query), render_points, query_points, levels=1)
+    source, target = _gray(render), _gray(query)
+    if exposure:
+        source = matched_exposure(source, target, source > 0)
+    tracked, ok = _lucas_kanade(source, target, render_points, query_points, levels=1)
     ok &= np.linalg.norm(tracked - query_points, axis=1) <= max_shift
     return np.where(ok[:, None], tracked, query_points)
 
@@ -132,7 +153,8 @@ def correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarra
     render_points = view.features.keypoints[matches[:, 1]].astype(np.float64)
     query_points = query_features.keypoints[matches[:, 0]].astype(np.float64)
     if conf.subpixel_px > 0 and len(matches):
-        query_points = subpixel(view.rgb, frame.image, render_points, query_points, conf.subpixel_px)
+        query_points = subpixel(view.rgb, frame.image, render_points, query_points, conf.subpixel_px,
+                                conf.match_exposure)
         tick(timings, "subpixel", start)
     return Correspondences(query_points, view.points3D[matches[:, 1]], num_matches, view.depth_scale)
 
@@ -140,12 +162,15 @@ def correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarra
 def tracked_correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
                             timings: dict[str, float]) -> Correspondences:
     """Render at ``cam_from_world`` [4, 4] (close to the query's pose), track the render's corners into the query
-    by pyramidal Lucas-Kanade and keep the tracks that come back within ``conf.track_consistency_px``."""
+    by pyramidal Lucas-Kanade and keep the tracks that come back within ``conf.track_consistency_px``; with
+    ``conf.match_exposure`` the render first takes the query's exposure (:func:`matched_exposure`)."""
     start = time.perf_counter()
     render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend)
     start = tick(timings, "render", start)
     source, target = _gray(render["rgb"]), _gray(frame.image)
     mask = (render["alpha"] >= conf.min_alpha).astype(np.uint8)
+    if conf.match_exposure:
+        source = matched_exposure(source, target, mask > 0)
     corners = cv2.goodFeaturesToTrack(source, maxCorners=conf.track_points, qualityLevel=0.01, minDistance=4,
                                       mask=mask)
     if corners is None:

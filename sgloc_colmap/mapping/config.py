@@ -20,7 +20,9 @@ from ..segmentation.segmenters import resolve_segmenter_conf
 class MappingConf:
     # Data
     max_side: int | None = None  # downscale training images so that their longer side is at most this
-    holdout_every: int = 8  # every n-th selected image (index % n == 0) is held out for evaluation
+    # 0: every selected image trains the map, as a map to localize in wants (and INRIA 3DGS without --eval); n >= 2:
+    # every n-th (index % n == 0) is held out, for the held-out PSNR / SSIM / depth error in map.json
+    holdout_every: int = 0
     # Optimisation
     iterations: int = 30_000
     seed: int = 0
@@ -107,8 +109,8 @@ class MappingConf:
             raise InputError(f"max_side must be >= 16 pixels, got {self.max_side}")
         if not 0 <= self.sh_degree <= 3:
             raise InputError(f"sh_degree must be 0..3, got {self.sh_degree}")
-        if self.holdout_every < 2:
-            raise InputError(f"holdout_every must be >= 2, got {self.holdout_every}")
+        if self.holdout_every < 2 and self.holdout_every != 0:
+            raise InputError(f"holdout_every must be 0 (no held-out views) or >= 2, got {self.holdout_every}")
         if self.max_gaussians < 1:
             raise InputError(f"max_gaussians must be >= 1, got {self.max_gaussians}")
         if self.lambda_depth < 0 or self.lambda_dense_depth < 0:

@@ -146,7 +146,7 @@ def load_depth(path: Path, camera: pycolmap.Camera, width: int, height: int) -> 
 def load_views(reconstruction: pycolmap.Reconstruction, image_dir: Path, images: list[pycolmap.Image],
                max_side: int | None, holdout_every: int, depth_dir: Path | None = None) -> list[View]:
     """Read, undistort and downscale the images (and the depth maps in ``depth_dir`` of those that have one); image
-    i (in name order) is held out when i % holdout_every == 0.
+    i (in name order) is held out when i % holdout_every == 0 (none when holdout_every is 0).
 
     Raises:
         InputError: an unreadable image, or one whose size differs from its camera's; an unusable depth map.
@@ -159,7 +159,7 @@ def load_views(reconstruction: pycolmap.Reconstruction, image_dir: Path, images:
         depth_path = None if depth_dir is None else depth_map_path(depth_dir, im.name)
         depth = None if depth_path is None else load_depth(depth_path, source_camera, camera.width, camera.height)
         views.append(View(im.name, im.image_id, camera, matrix_from_rigid(im.cam_from_world()), image,
-                          heldout=i % holdout_every == 0, depth=depth))
+                          heldout=holdout_every > 0 and i % holdout_every == 0, depth=depth))
     n_held = sum(v.heldout for v in views)
     logger.info(f"Loaded {len(views)} views at {views[0].width}x{views[0].height} "
                 f"({len(views) - n_held} training, {n_held} held out)")

@@ -130,9 +130,11 @@ def gt_mask_builder(gt: dict[str, np.ndarray]):
     return build
 
 
-# Small schedule: densification from iteration 5 to 40 every 5, identity training from iteration 24.
-FAST = dict(iterations=60, max_side=None, sh_degree=1, sh_increase_every_fraction=0.5, densify_from_fraction=0.08,
-            densify_until_fraction=0.67, densify_every_iterations=5, opacity_reset_every_fraction=1.0,
+# Small schedule: densification from iteration 5 to 40 every 5, identity training from iteration 24; every 8th
+# view held out, for the evaluation the tests check.
+FAST = dict(iterations=60, holdout_every=8, max_side=None, sh_degree=1, sh_increase_every_fraction=0.5,
+            densify_from_fraction=0.08, densify_until_fraction=0.67, densify_every_iterations=5,
+            opacity_reset_every_fraction=1.0,
             identity_from_fraction=0.4, reg3d_every_iterations=2, reg3d_sample=64, checkpoint_every_iterations=20,
             max_gaussians=3000, min_instance_gaussians=5, position_lr_init=1.6e-3, position_lr_final=1.6e-5,
             densify_grad_threshold=2e-3)
