@@ -39,6 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CASTLE = ROOT.parent / "shared" / "datasets" / "castle_p19"
 HOLDOUT_EVERY = 8  # every 8th view held out (the maps that localize train on all; --set holdout_every=N overrides)
 
+
 def _mapping_run(args: dict) -> dict:
     """``mapping.main(**args)``'s map.json with the run's CPU seconds and its process's peak memory."""
     import resource

@@ -111,9 +111,9 @@ def run_mapping(work: Path, args: argparse.Namespace, ray) -> list[tuple[str, di
     model_dir, images, _ = prepare_scene(work)
     common = {"images": str(images), "preset": "cpu", "iterations": args.iterations, "identity": False,
               "overwrite": True}
-    # the whole map holds out every 8th view, the views both maps are compared at
     task = ray.remote(num_cpus=1, max_calls=1)(train_map)  # a fresh process per map: its own peak memory
     start = time.perf_counter()
+    # the whole map holds out every 8th view: the views both maps are compared at
     whole = ray.get(task.remote({**common, "colmap": str(model_dir), "out": str(work / "map_whole"), "every": 3,
                                  "holdout_every": 8}))
     rows = [("whole map, 1 task", {"info": whole, "wall": time.perf_counter() - start, "psnr": heldout_psnr(
