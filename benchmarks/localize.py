@@ -2,8 +2,8 @@
 (``--hloc``) and an hloc-style structure-based baseline built from sgloc's matcher (benchmarks/hloc_baseline.py),
 in one run. Prints a markdown table: median cm / deg, recall (1 cm, 1 deg) and (5 cm, 5 deg), seconds per query
 per stage, and seconds to build the reference (map: splat training, retrieval model, submap renders, the photo
-finish's triangulation and features; hloc: features, matching, triangulation; the DISK triangulation that seeds the
-map is not counted).
+finish's triangulation and features; hloc: features, matching, triangulation; the known-pose triangulation that
+seeds the map is not counted: docs/benchmarks.md times it).
 
 Datasets (``--datasets``; everything is cached under ``--work-dir`` and reused by the next run):
 - ``demo``: the generated room (data_tools.synthetic_scene, 7-Scenes layout) converted with depth-backprojected
@@ -14,9 +14,9 @@ Datasets (``--datasets``; everything is cached under ``--work-dir`` and reused b
 - ``castle`` / ``herzjesu``: ../shared/datasets/castle_p19 and herzjesu_p8: map from the even images, query the
   odd ones; ground truth in gt/.
 Real datasets: the query images are taken out and the rest re-triangulated with known poses
-(recipes.colmap_project.split_project, DISK+LightGlue), so no query observation shapes the map; that model seeds
-the map and is the baseline's 3D structure. The demo's baseline model is the known-pose triangulation of the
-map's own images.
+(recipes.colmap_project.split_project; ``--source-features``, default DISK+LightGlue), so no query observation
+shapes the map; that model seeds the map and is the baseline's 3D structure (the baseline matches with its
+features). The demo's baseline model is the known-pose triangulation of the map's own images.
 
 Baseline: the query is matched to the mapping images paired with it (``--baseline-pairs``: ``retrieval``, the
 nearest mapping views of the semantic retrieval's top submaps, hloc's pairs_from_retrieval with our retriever,
@@ -42,7 +42,7 @@ made by ``sgloc map`` and counted in the build seconds).
 
     python -m benchmarks.localize [--datasets demo 7scenes castle herzjesu] [--quick] [--work-dir DIR]
         [--iterations N] [--max-queries N] [--modes pnp pnp+photos pnp+photos-disk none ...] [--hloc [PATH]]
-        [--no-baseline] [--threads auto|N] [--busy] [--depth-maps] [--set FIELD=VALUE ...]
+        [--no-baseline] [--threads auto|N] [--busy] [--depth-maps] [--source-features PRESET] [--set FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -64,6 +64,7 @@ from benchmarks import hloc_baseline
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import logger
 from sgloc_colmap.conf import parse_assignments
+from sgloc_colmap.features import confs as feature_confs
 from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs
 from sgloc_colmap.localization import PRESETS, make_conf
 
@@ -76,7 +77,8 @@ RANSAC_SEED = 0  # the baseline's, as sgloc's PnP: a table that reproduces (benc
 
 @dataclass
 class Prepared:
-    """A dataset ready to localize: map, baseline model, queries (hloc list + names) and ground truth."""
+    """A dataset ready to localize: map, baseline model (and the feature preset it was triangulated with), queries
+    (hloc list + names) and ground truth."""
 
     map_dir: Path
     baseline_model: Path
@@ -84,6 +86,7 @@ class Prepared:
     queries: Path
     list_test: Path
     gt: Path
+    features: str = FEATURES
 
 
 def prepare_demo(work: Path, args: argparse.Namespace) -> Prepared:
@@ -101,9 +104,10 @@ def prepare_demo(work: Path, args: argparse.Namespace) -> Prepared:
         posed.mkdir(parents=True, exist_ok=True)
         names = {im.name for im in info.images.values()}
         colmap_project.posed_subset(load_reconstruction(converted / "sfm"), names).write_text(posed)
-    baseline = steps.triangulate(posed, scene, work / "baseline_sfm", FEATURES, num_neighbors=args.num_neighbors)
+    baseline = steps.triangulate(posed, scene, work / "baseline_sfm", args.source_features,
+                                 num_neighbors=args.num_neighbors)
     return Prepared(map_dir, baseline, scene, converted / "queries_with_intrinsics.txt",
-                    converted / "list_test.txt", converted / "gt")
+                    converted / "list_test.txt", converted / "gt", args.source_features)
 
 
 def prepare_project(work: Path, args: argparse.Namespace, model: Path, images: Path, query_names: list[str],
@@ -112,13 +116,28 @@ def prepare_project(work: Path, args: argparse.Namespace, model: Path, images: P
     images depth maps (beside the mapping model, where ``sgloc map`` finds them)."""
     from data_tools import seven_scenes
 
-    project = colmap_project.split_project(model, images, work, query_names, FEATURES,
+    project = colmap_project.split_project(model, images, work, query_names, args.source_features,
                                            num_neighbors=args.num_neighbors, mapping_names=mapping_names)
     if depth_scene is not None and not (work / "map" / "map.json").is_file():
         seven_scenes.write_model_depth_maps(depth_scene, project.mapping_model, project.mapping_model.parent)
     map_dir = steps.build_map(project.mapping_model, images, work / "map", args.preset, args.iterations,
                               overrides=parse_assignments(args.assignments))
-    return Prepared(map_dir, project.mapping_model, images, project.queries, project.list_test, model)
+    return Prepared(map_dir, project.mapping_model, images, project.queries, project.list_test, model,
+                    args.source_features)
+
+
+def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments :func:`prepare` reads: how each dataset is split, triangulated and mapped."""
+    parser.add_argument("--preset", default="cpu", help="mapping preset")
+    parser.add_argument("--iterations", type=int, help="mapping iterations (default: the preset's; demo 1000)")
+    parser.add_argument("--map-every", type=int, default=1, help="7scenes: map from every n-th of frames 0-395")
+    parser.add_argument("--depth-maps", action="store_true", help="7scenes: map with the Kinect depth too")
+    parser.add_argument("--set", dest="assignments", action="append", metavar="FIELD=VALUE", default=[],
+                        help="override one MappingConf field of every map, e.g. --set antialiased=true (repeatable)")
+    parser.add_argument("--num-neighbors", type=int, default=10, help="pairs per image in known-pose triangulation")
+    parser.add_argument("--source-features", default=FEATURES, choices=tuple(feature_confs),
+                        help="feature preset of the known-pose triangulation that seeds the map, and of the "
+                             "baseline (a work dir caches one triangulation: use another --work-dir per preset)")
 
 
 def prepare(name: str, work: Path, args: argparse.Namespace) -> Prepared:
@@ -229,7 +248,8 @@ def run_baseline(prepared: Prepared, work: Path, queries: Path, list_test: Path,
     pairs, retrieval_s = baseline_pairs(prepared, work, queries, choice)
     results = work / f"results_baseline_{'all' if pairs is None else 'semantic10'}_{queries.stem}.txt"
     outputs = hloc_baseline.main(prepared.baseline_model, queries, results, prepared.images, pairs,
-                                 conf=FEATURES, cache=work / "baseline_reference.pkl", random_seed=RANSAC_SEED)
+                                 conf=prepared.features, cache=work / "baseline_reference.pkl",
+                                 random_seed=RANSAC_SEED)
     metrics = steps.evaluate(prepared.gt, results, list_test)
     stages = {k: float(np.mean([o["timings"][k] for o in outputs.values()])) for k in ("extract", "match", "pnp",
                                                                                          "total")}
@@ -316,14 +336,8 @@ def main() -> None:
     parser.add_argument("--datasets", nargs="+", choices=("demo", "7scenes", "castle", "herzjesu"),
                         default=["demo", "7scenes", "castle", "herzjesu"])
     parser.add_argument("--work-dir", type=Path, default=ROOT / "outputs" / "bench_localize")
-    parser.add_argument("--preset", default="cpu", help="mapping preset")
-    parser.add_argument("--iterations", type=int, help="mapping iterations (default: the preset's; demo 1000)")
     parser.add_argument("--max-queries", type=int, help="evenly spaced queries per dataset (default: all)")
-    parser.add_argument("--map-every", type=int, default=1, help="7scenes: map from every n-th of frames 0-395")
-    parser.add_argument("--depth-maps", action="store_true", help="7scenes: map with the Kinect depth too")
-    parser.add_argument("--set", dest="assignments", action="append", metavar="FIELD=VALUE", default=[],
-                        help="override one MappingConf field of every map, e.g. --set antialiased=true (repeatable)")
-    parser.add_argument("--num-neighbors", type=int, default=10, help="pairs per image in known-pose triangulation")
+    add_dataset_arguments(parser)
     parser.add_argument("--modes", nargs="+", choices=tuple(PRESETS), help="localizer presets",
                         default=["pnp", "pnp+photos", "none"])
     parser.add_argument("--topk", type=int, help="coarse candidates per query (default: the conf's)")
@@ -365,8 +379,8 @@ def main() -> None:
         logger.info(f"[bench] {name} done")
     setting = "".join(f", --set {a}" for a in args.assignments) + (", 7scenes depth maps" if args.depth_maps else "")
     print(f"\nmapping preset {args.preset}{setting}, iterations {args.iterations or 'preset (demo: 1000)'}, "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, features {FEATURES}, localizer threads "
-          f"{args.threads or 'as torch starts them'}")
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, source model and baseline "
+          f"{args.source_features}, localizer threads {args.threads or 'as torch starts them'}")
     print_table(rows)
     print("\nPer-step profile of one query (mean over the queries; refine: summed over the candidates refined):\n")
     print_profiles(rows)

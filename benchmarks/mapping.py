@@ -12,7 +12,8 @@ Scenes:
   ``instance.png`` (nearest-resized), one Hungarian matching over all held-out views
   (``segmentation.matched_miou_views``), so ids must also agree across views.
 - ``castle``: ../shared/datasets/castle_p19 (19 photos, GT poses), points from known-pose triangulation
-  (data_tools.triangulation, cached in the work folder), mapped at 384x256.
+  (data_tools.triangulation, cached in the work folder), mapped at the preset's size (``cpu``: 384x256,
+  ``cpu-full``: 768x512).
 
 Every 8th view of each scene is held out (``holdout_every``; maps built to localize in train on every view).
 Each map is built in a fresh process (``sgloc_colmap.mapping.main``), so peak memory is that run's own.
@@ -123,7 +124,7 @@ def main() -> None:
             run = {"every": args.every, "iterations": args.demo_iterations or None}
         else:
             model, images = prepare_castle(work)
-            run = {"max_side": 384, "iterations": args.iterations}
+            run = {"iterations": args.iterations}
         map_dir = work / f"map_{scene}"
         info, wall = build_map({"colmap": str(model), "images": str(images), "out": str(map_dir),
                                 "preset": args.preset, "overwrite": True, "holdout_every": HOLDOUT_EVERY, **run,

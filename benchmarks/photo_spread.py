@@ -15,7 +15,7 @@ is closer. A seed spread well below the gap means the gap is the photos; an inte
 queries do not tell the two apart.
 
     python -m benchmarks.photo_spread --work-dir DIR [--datasets 7scenes castle herzjesu demo] [--max-queries N]
-        [--seeds 10]
+        [--seeds 10] [the dataset arguments the benchmarks.localize run was given: --num-neighbors, --set, ...]
 """
 
 from __future__ import annotations
@@ -56,7 +56,8 @@ def query_matches(prepared: localize.Prepared, work: Path, queries: Path) -> dic
     baseline_results = next(work.glob(f"results_baseline_*_{queries.stem}.txt"))
     baseline_logs = read_logs(baseline_results)["loc"]
     model = load_reconstruction(prepared.baseline_model)
-    baseline = hloc_baseline.Baseline(model, prepared.images, localize.FEATURES, cache=work / "baseline_reference.pkl")
+    baseline = hloc_baseline.Baseline(model, prepared.images, prepared.features,
+                                      cache=work / "baseline_reference.pkl")
     conf: LocalizerConf = make_conf("pnp+photos")
     photos = ReferencePhotos(model, prepared.images, cache_dir=prepared.map_dir / "cache" / "photo_features")
     by_name = {im.name: im for im in photos.images}
@@ -100,10 +101,7 @@ def main() -> None:
     parser.add_argument("--work-dir", type=Path, default=ROOT / "outputs" / "bench_localize")
     parser.add_argument("--max-queries", type=int, help="as given to benchmarks/localize.py")
     parser.add_argument("--seeds", type=int, default=10, help="RANSAC seeds 0..N-1")
-    parser.add_argument("--preset", default="cpu", help=argparse.SUPPRESS)  # localize.prepare's arguments
-    parser.add_argument("--iterations", type=int, help=argparse.SUPPRESS)
-    parser.add_argument("--map-every", type=int, default=1, help="as given to benchmarks/localize.py")
-    parser.add_argument("--num-neighbors", type=int, default=10, help="as given to benchmarks/localize.py")
+    localize.add_dataset_arguments(parser)  # as given to benchmarks/localize.py, whose maps it reads
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     print("\n| dataset | queries | method | median cm: mean over seeds [min, max] | finish - baseline, 95% interval "

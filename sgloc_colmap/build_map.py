@@ -2,7 +2,7 @@
 the localizer matches with: the submaps' renders (:mod:`sgloc_colmap.localization.views`) and the mapping photos'
 features.
 
-    sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|gpu] [--max-side PX]
+    sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|cpu-full|gpu] [--max-side PX]
               [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
               [--submap-interval M] [--submap-side M] [--no-retrieval]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from data_tools.rgbd_model import DepthModelConf
@@ -26,6 +28,13 @@ def test_every_stage_takes_a_preset_a_dict_or_an_instance():
     assert make_retrieval_conf({"preset": "default", "epochs": 3}).epochs == 3
     assert AssociationConf.from_any({"thresholds": [0.9, 0.5]}).thresholds == (0.9, 0.5)
     assert build_conf(DepthModelConf, None, {"stride": 4}, what="depth model").stride == 4
+
+
+def test_the_full_resolution_mapping_preset_is_the_cpu_schedule_at_768_px():
+    cpu, full = mapping_conf("cpu"), mapping_conf("cpu-full")
+    changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(full, f.name)}
+    assert changed == {"max_side", "densify_grad_threshold", "lambda_depth"}
+    assert (full.max_side, full.densify_grad_threshold, full.lambda_depth) == (768, 1e-4, 2.0)
 
 
 def test_localizer_presets_match_by_sift_or_by_disk():

@@ -32,6 +32,16 @@ def test_known_pose_triangulation_on_real_photos(tmp_path):
             assert (image.cam_from_world() * point.xyz)[2] > 0
 
 
+def test_sift_dense_triangulates_several_times_the_points_of_sift(tmp_path):
+    """The looser SIFT preset's extra matches are the known poses' to verify: more points, still sub-pixel."""
+    herzjesu = shared_dataset("herzjesu_p8")
+    models = {conf: main(herzjesu / "gt", herzjesu / "images", tmp_path / conf, conf=conf, num_neighbors=3)
+              for conf in ("sift", "sift-dense")}
+    assert models["sift-dense"].num_points3D() > 2 * models["sift"].num_points3D()
+    assert models["sift-dense"].compute_mean_reprojection_error() < 0.6
+    assert models["sift-dense"].compute_mean_track_length() > 2.5
+
+
 def test_pairs_and_epipolar_errors():
     gt = load_reconstruction(shared_dataset("herzjesu_p8") / "gt")
     images = registered_images(gt)

@@ -163,6 +163,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every_iterations": 250,
     },
 }
+# The `cpu` schedule at up to 768 px (the Strecha and 7-Scenes photos' own size). castle_p19 at 768x512: the
+# default densification threshold (2e-4) leaves 31 k Gaussians there; 1e-4 and the depth term at 2.0 give 21.998 dB
+# held out in 10.9 min; 1200 iterations densify to 190 k Gaussians and pass 15 min (docs/benchmarks.md, Mapping).
+PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "densify_grad_threshold": 1e-4, "lambda_depth": 2.0}
 
 
 def make_conf(preset: str | dict | MappingConf | None = "cpu", **overrides: Any) -> MappingConf:
