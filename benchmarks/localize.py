@@ -86,7 +86,7 @@ class Prepared:
     queries: Path
     list_test: Path
     gt: Path
-    features: str = FEATURES
+    features: str
 
 
 def prepare_demo(work: Path, args: argparse.Namespace) -> Prepared:

@@ -134,7 +134,6 @@ def gt_mask_builder(gt: dict[str, np.ndarray]):
 # view held out, for the evaluation the tests check.
 FAST = dict(iterations=60, holdout_every=8, max_side=None, sh_degree=1, sh_increase_every_fraction=0.5,
             densify_from_fraction=0.08, densify_until_fraction=0.67, densify_every_iterations=5,
-            opacity_reset_every_fraction=1.0,
-            identity_from_fraction=0.4, reg3d_every_iterations=2, reg3d_sample=64, checkpoint_every_iterations=20,
-            max_gaussians=3000, min_instance_gaussians=5, position_lr_init=1.6e-3, position_lr_final=1.6e-5,
-            densify_grad_threshold=2e-3)
+            opacity_reset_every_fraction=1.0, identity_from_fraction=0.4, reg3d_every_iterations=2, reg3d_sample=64,
+            checkpoint_every_iterations=20, max_gaussians=3000, min_instance_gaussians=5, position_lr_init=1.6e-3,
+            position_lr_final=1.6e-5, densify_grad_threshold=2e-3)
