@@ -34,8 +34,8 @@ hloc's RANSAC is seeded here too (``config``), so its rows reproduce.
 
 Each mode runs its localizer preset as shipped (``pnp+photos``: two render rounds of pnp, then the photo finish,
 sgloc_colmap.localization.photos, with the 3 mapping photos nearest to the refined pose and the 10 nearest to the
-coarse candidates, ``photo_retrieved``, its 3D points those of the map's own SIFT triangulation of its source poses,
-made by ``sgloc map`` and counted in the build seconds).
+coarse candidates, ``photo_retrieved``, its 3D points those of the map's own dense-SIFT triangulation of its source
+poses, made by ``sgloc map`` and counted in the build seconds).
 
 ``--threads auto`` sizes the localizer's thread pools to the cores other processes leave free, query by query;
 ``--busy`` runs the sgloc rows a second time with a CPU-bound loop busy on one core (rows marked ``busy``).

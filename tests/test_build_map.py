@@ -48,15 +48,15 @@ def test_map_has_all_stages(built: tuple[Path, dict]) -> None:
     assert json.loads((out / "cache" / "render_views" / "precomputed.json").read_text()) == result["views"]
     photos = result["photo_features"]  # and every mapping photo's features for the photo finish
     assert photos["photos"] == photos["extracted"] == len(list((out / "cache" / "photo_features").rglob("*.npz")))
-    # ... whose 3D points are the mapping poses triangulated with those (SIFT) features: each observation of the
-    # model is a keypoint the finish extracts
+    # ... whose 3D points are the mapping poses triangulated with those (dense SIFT) features: each observation of
+    # the model is a keypoint the finish extracts
     assert photos["triangulated"]
     (reference,) = (out / "cache" / "photo_reference").iterdir()
     model = pycolmap.Reconstruction(str(reference))
     assert model.num_points3D() > 0 and model.num_reg_images() == len(load_reconstruction(out / "reference").images)
     localizer = Localizer(out)
     photo = next(iter(localizer.reference_photos.images))
-    feats = localizer.reference_photos.features(photo, "sift", 0.1)
+    feats = localizer.reference_photos.features(photo, localizer.conf.finish_features, 0.1)
     observed = sum(p.has_point3D() for p in model.images[photo.image_id].points2D)
     assert observed > 0 and (feats.point3D_ids >= 0).sum() == observed
 

@@ -38,17 +38,23 @@ def test_the_full_resolution_mapping_preset_is_the_cpu_schedule_at_768_px():
 
 
 def test_localizer_presets_match_by_sift_or_by_disk():
-    """The shipped presets: SIFT against the renders and the photos, thread pools sized to the free cores;
-    pnp+photos-disk matches by DISK + LightGlue and finishes through the source model as is."""
+    """The shipped presets: SIFT against the renders, dense SIFT against the photos (their own triangulation),
+    thread pools sized to the free cores; pnp+photos-disk matches by DISK + LightGlue and finishes through the
+    source model as is."""
     fast, disk = localizer_conf("pnp+photos"), localizer_conf("pnp+photos-disk")
-    assert (fast.features, fast.finish_features, fast.pnp_iterations, fast.num_threads) == ("sift", "sift", 2, "auto")
+    assert (fast.features, fast.finish_features, fast.pnp_iterations, fast.num_threads) == (
+        "sift", "sift-dense", 2, "auto")
+    assert fast.photo_guided_ratio == 0.8 and disk.photo_guided_ratio == 0.9
     assert disk.features == disk.finish_features == "disk+lightglue" and disk.photo_features is None
     assert (disk.photos, disk.accept_inliers, disk.pnp_iterations) == (3, 50, 3)
     # the finish on the render rounds' keypoints needs their features
     assert localizer_conf("pnp+photos-disk", photo_query_features="working").finish_features == "disk+lightglue"
-    assert localizer_conf("pnp+photos", photo_query_features="working").finish_features == "sift"
-    with pytest.raises(InputError, match="photo_query_features='working'"):
-        localizer_conf("pnp+photos", features="disk+lightglue", photo_query_features="working")
+    assert localizer_conf("pnp+photos", photo_features="sift",
+                          photo_query_features="working").finish_features == "sift"
+    for features, photo_features in (("disk+lightglue", "sift"), ("sift", "sift-dense")):
+        with pytest.raises(InputError, match="photo_query_features='working'"):
+            localizer_conf("pnp+photos", features=features, photo_features=photo_features,
+                           photo_query_features="working")
 
 
 @pytest.mark.parametrize("build, message", [

@@ -89,10 +89,11 @@ class LocalizerConf:
     photo_retrieved: int = 10  # and this many nearest to the coarse candidates' poses, taken in turn (hloc's
     # retrieval pairs: the photos near a slightly wrong pose still see the query's scene)
     photo_max_angle: float = 60.0  # degrees between the viewing directions of the pose and of a photo
-    photo_features: str | dict | None = "sift"  # feature preset or conf of the photos and the query in the
+    photo_features: str | dict | None = "sift-dense"  # feature preset or conf of the photos and the query in the
     # finish; its 3D points: the map's source poses triangulated with these features (MAP_DIR/cache/photo_reference,
     # made by ``sgloc map``), or the ``source_model`` given to the Localizer as is. None: ``features``, and the
-    # source model as is (one triangulated with them, e.g. by ``sgloc convert triangulate``)
+    # source model as is (one triangulated with them, e.g. by ``sgloc convert triangulate``). sift-dense rather than
+    # sift: 3x the points (RedKitchen 0.41 -> 0.30 cm, herzjesu 0.82 -> 0.64, docs/benchmarks.md)
     photo_association_px: float = 0.1  # a photo keypoint takes the 3D point observed this close to it (the
     # model triangulated with these features: the same positions; any other model: only where they coincide)
     photo_max_error: float = 12.0  # RANSAC threshold, pixels of the query as given (hloc's localize_sfm default:
@@ -107,7 +108,7 @@ class LocalizerConf:
     # of the query as given), one pass per window, each from the pose of the pass before
     photo_guided_similarity: float | None = None  # "guided": least cosine similarity of the descriptors (None:
     # the extractor's, photos.GUIDED_SIMILARITY: RootSIFT's are higher than DISK's for the same pair)
-    photo_guided_ratio: float = 0.9  # "guided": the best keypoint's descriptor distance at most this times the
+    photo_guided_ratio: float = 0.8  # "guided": the best keypoint's descriptor distance at most this times the
     # second best's in the window (Lowe's ratio: repeated structure puts look-alikes side by side; 1: off)
     photo_query_features: str = "full"  # "full": extracted from the query as given; "working": the render rounds'
     # (working resolution) moved into its pixels, no second extraction: faster, less accurate on queries larger
@@ -179,9 +180,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pnp+photos": {"refine": "pnp", "photos": 3},
     # DISK + LightGlue against the renders and the photos (these through the source model as is: one triangulated
     # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at 5-10x the time; its
-    # second tracking round puts 15 of RedKitchen's 20 queries closer (the same median)
+    # second tracking round puts 15 of RedKitchen's 20 queries closer (the same median); DISK's guided finish keeps
+    # the ratio 0.9 it was measured with
     "pnp+photos-disk": {"refine": "pnp", "photos": 3, "features": "disk+lightglue", "accept_inliers": 50,
-                        "photo_features": None, "pnp_iterations": 3},
+                        "photo_features": None, "photo_guided_ratio": 0.9, "pnp_iterations": 3},
     "icomma": {"refine": "icomma"},
     "none": {"refine": "none"},
     "coarse": {"refine": "none", "filter": False},  # retrieval's top-1 pose, no rendering at all
