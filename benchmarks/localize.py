@@ -37,6 +37,10 @@ sgloc_colmap.localization.photos, with the 3 mapping photos nearest to the refin
 coarse candidates, ``photo_retrieved``, its 3D points those of the map's own dense-SIFT triangulation of its source
 poses, made by ``sgloc map`` and counted in the build seconds).
 
+After the table: each row's median translation error with its 90 % bootstrap interval over the queries, and its
+ratio to ``hloc (exhaustive)``'s median with a paired interval (the same resampled queries for both), which says
+whether a median of so few queries decides a comparison; then where a query's time goes.
+
 ``--threads auto`` sizes the localizer's thread pools to the cores other processes leave free, query by query;
 ``--busy`` runs the sgloc rows a second time with a CPU-bound loop busy on one core (rows marked ``busy``).
 
@@ -331,6 +335,45 @@ def print_table(rows: list[tuple[str, str, dict]]) -> None:
               f"| {m['recall']['5cm_5deg'] * 100:.1f}% | {format_stages(row['stages'])} | {build} |")
 
 
+def median_intervals(errors: dict[str, float], reference: dict[str, float] | None = None, level: float = 0.9,
+                     resamples: int = 2000, seed: int = 0) -> tuple[tuple[float, float], tuple[float, float] | None]:
+    """Bootstrap intervals of a median error over the queries: ``errors`` {query: error} resampled with
+    replacement ``resamples`` times (seeded), the central ``level`` of the resampled medians; with ``reference``
+    ({query: error} of another method on the same queries), the interval of the ratio of the two medians on the
+    same resampled queries (paired: a query hard for both moves both). A query missing from ``reference`` is
+    an error; an unlocalized one is inf in both (a ratio of two inf medians is nan).
+    Returns ((low, high) of the median, (low, high) of the ratio or None)."""
+    names = sorted(errors)
+    picks = np.random.default_rng(seed).integers(0, len(names), size=(resamples, len(names)))
+    values = np.array([errors[n] for n in names], dtype=float)
+    tail = (1 - level) / 2 * 100
+    medians = np.median(values[picks], axis=1)
+    bounds = tuple(float(v) for v in np.percentile(medians, [tail, 100 - tail]))
+    if reference is None:
+        return bounds, None
+    other = np.median(np.array([reference[n] for n in names], dtype=float)[picks], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratios = medians / other
+    return bounds, tuple(float(v) for v in np.percentile(ratios, [tail, 100 - tail]))
+
+
+def print_intervals(rows: list[tuple[str, str, dict]], level: float = 0.9) -> None:
+    """Each row's median translation error with its bootstrap interval over the queries, and its ratio to
+    ``hloc (exhaustive)``'s median on the same queries where the run has that row (:func:`median_intervals`)."""
+    hloc = {dataset: row["metrics"]["per_image"] for dataset, method, row in rows if method == "hloc (exhaustive)"}
+    print(f"\nMedian translation error, {level:.0%} bootstrap interval over the queries, and the ratio to hloc "
+          f"(exhaustive)'s median on the same resampled queries:\n\n| dataset | method | median t (cm) | interval "
+          "(cm) | ratio to hloc | interval |\n|---|---|---|---|---|---|")
+    for dataset, method, row in rows:
+        m = row["metrics"]
+        errors = {name: e[0] * 100 for name, e in m["per_image"].items()}
+        reference = {name: e[0] * 100 for name, e in hloc[dataset].items()} if dataset in hloc else None
+        (low, high), ratio = median_intervals(errors, reference, level)
+        against = (f"{m['median_t_cm'] / np.median(list(reference.values())):.2f} | {ratio[0]:.2f}-{ratio[1]:.2f}"
+                   if ratio is not None else "- | -")
+        print(f"| {dataset} | {method} | {m['median_t_cm']:.2f} | {low:.2f}-{high:.2f} | {against} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--datasets", nargs="+", choices=("demo", "7scenes", "castle", "herzjesu"),
@@ -382,6 +425,7 @@ def main() -> None:
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, source model and baseline "
           f"{args.source_features}, localizer threads {args.threads or 'as torch starts them'}")
     print_table(rows)
+    print_intervals(rows)
     print("\nPer-step profile of one query (mean over the queries; refine: summed over the candidates refined):\n")
     print_profiles(rows)
 
