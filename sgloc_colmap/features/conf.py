@@ -44,7 +44,8 @@ confs: dict[str, dict[str, Any]] = {
         "matcher": {"name": "adalam"},
     },
     # For known-pose triangulation, where the poses verify every match: a lower contrast threshold and a looser
-    # ratio test give DISK + LightGlue's point count on RedKitchen at 1/20 of its time (docs/benchmarks.md)
+    # ratio test give DISK + LightGlue's point count on RedKitchen at 1/20 of its time (docs/benchmarks.md); the
+    # photo finish's default (the map's photos triangulated with it, the query extracted with it)
     "sift-dense": {
         "extractor": {"name": "sift", "max_keypoints": 8192, "resize_max": 1600, "contrast_threshold": 0.01},
         "matcher": {"name": "nn", "ratio_threshold": 0.9, "mutual": True},

@@ -93,7 +93,8 @@ class LocalizerConf:
     # finish; its 3D points: the map's source poses triangulated with these features (MAP_DIR/cache/photo_reference,
     # made by ``sgloc map``), or the ``source_model`` given to the Localizer as is. None: ``features``, and the
     # source model as is (one triangulated with them, e.g. by ``sgloc convert triangulate``). sift-dense rather than
-    # sift: 3x the points (RedKitchen 0.41 -> 0.30 cm, herzjesu 0.82 -> 0.64, docs/benchmarks.md)
+    # sift: 3x the points (with photo_guided_ratio 0.8: RedKitchen 0.41 -> 0.30 cm, herzjesu 0.82 -> 0.64,
+    # castle 3.63 -> 4.92; docs/benchmarks.md)
     photo_association_px: float = 0.1  # a photo keypoint takes the 3D point observed this close to it (the
     # model triangulated with these features: the same positions; any other model: only where they coincide)
     photo_max_error: float = 12.0  # RANSAC threshold, pixels of the query as given (hloc's localize_sfm default:
