@@ -64,6 +64,7 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     (lambda: localizer_conf({"icomma": 3}), "'icomma' expects IcommaConf"),
     (lambda: localizer_conf("pnp+photo"), r"unknown localizer preset 'pnp\+photo' \(did you mean 'pnp\+photos'\?\)"),
     (lambda: localizer_conf(["pnp"]), "a preset name, a dict of fields or a LocalizerConf"),
+    (lambda: localizer_conf({"near_fraction": 1.0}), r"near_fraction must be in \[0, 1\)"),
     (lambda: mapping_conf("cpu", iterations=2.5), "'iterations' expects int"),
     (lambda: mapping_conf("cpu", densify_until_fraction=1.5), "fractions of the run must be in \\[0, 1\\]"),
     (lambda: mapping_conf("cpu", densify_every_iterations=0), "periods in iterations must be >= 1"),

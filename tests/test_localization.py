@@ -191,7 +191,7 @@ def test_an_antialiased_map_is_localized_at_the_matchers_resolution(room_map, sp
 
 def test_coarse_renders_are_made_once_and_kept_on_disk(room_map, splat_map, tmp_path):
     """The filter's and the first pnp round's renders of a coarse pose are kept: a second localizer on the same map
-    finds them on disk and localizes to the same pose; new splats make them again."""
+    finds them on disk and localizes to the same pose; another near culling or new splats make them again."""
     map_dir = tmp_path / "map"
     shutil.copytree(room_map, map_dir, ignore=shutil.ignore_patterns("cache"))
     image, gt = query(splat_map, 3.5)
@@ -207,6 +207,9 @@ def test_coarse_renders_are_made_once_and_kept_on_disk(room_map, splat_map, tmp_
     assert [c.psnr for c in repeat.candidates] == [c.psnr for c in out.candidates]
     uncached = Localizer(map_dir, {"render_disk_cache": False}).localize(image, camera(), coarse=coarse)
     assert np.array_equal(matrix_from_rigid(uncached.cam_from_world), matrix_from_rigid(out.cam_from_world))
+    uncut = Localizer(map_dir, {"near_fraction": 0.0})  # renders of all the Gaussians are other renders
+    uncut.localize(image, camera(), coarse=coarse)
+    assert (uncut.views.hits, uncut.views.misses) == (0, 3)
     os.utime(map_dir / "splats.ply", ns=(0, 0))  # another splats file: the kept renders are stale
     stale = Localizer(map_dir)
     stale.localize(image, camera(), coarse=coarse)

@@ -343,3 +343,29 @@ def test_frustum_cull_keeps_every_gaussian_the_rasterizer_draws():
     drawn = set(torch.nonzero(meta["radii"][0] > 0).squeeze(1).tolist())
     kept = frustum_cull(scene.means, 3 * scene.scales.amax(dim=-1), viewmat, scene.Ks[0], 64, 48)
     assert drawn <= set(kept.tolist()) and len(kept) < 3000
+
+
+def test_near_fraction_leaves_out_a_floater_in_front_of_the_camera():
+    """A large opaque Gaussian 1 m in front of the camera hides a wall 10 m away; with near_fraction it is culled
+    and the render shows the wall. Nothing else changes: the wall's Gaussians all lie beyond the cut."""
+    from sgloc_colmap.mapping.gaussians import Splats, rgb_to_sh
+    from sgloc_colmap.mapping.rendering import frustum_cull, render
+
+    grid = torch.stack(torch.meshgrid(torch.linspace(-6, 6, 25), torch.linspace(-5, 5, 21), indexing="xy"), -1)
+    wall = torch.cat([grid.reshape(-1, 2), torch.full((25 * 21, 1), 10.0)], 1)
+    means = torch.cat([wall, torch.tensor([[0.0, 0.0, 1.0]])])
+    n = len(means)
+    scales = torch.full((n, 3), 0.35)
+    scales[-1] = 0.8  # the floater: 1.6 m across, 1 m away
+    rgb = torch.full((n, 3), 0.8)
+    rgb[-1] = 0.1
+    splats = Splats(means, torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(n, 1), scales, torch.full((n,), 0.99),
+                    rgb_to_sh(rgb)[:, None], None)
+    viewmat, K = torch.eye(4), torch.tensor([[40.0, 0.0, 32.0], [0.0, 40.0, 24.0], [0.0, 0.0, 1.0]])
+    radii = 3 * scales.amax(-1)
+    assert len(frustum_cull(means, radii, viewmat, K, 64, 48)) == n
+    culled = frustum_cull(means, radii, viewmat, K, 64, 48, near_fraction=0.2)
+    assert (n - 1) not in culled.tolist() and len(culled) == len(frustum_cull(wall, radii[:-1], viewmat, K, 64, 48))
+    plain, cut = (render(splats, viewmat, K, 64, 48, 0, near_fraction=f) for f in (0.0, 0.2))
+    assert plain["depth"][24, 32] < 2.0 and plain["rgb"][24, 32].mean() < 0.3
+    assert abs(float(cut["depth"][24, 32]) - 10.0) < 0.5 and cut["rgb"][24, 32].mean() > 0.6

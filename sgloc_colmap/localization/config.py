@@ -76,6 +76,10 @@ class LocalizerConf:
     match_exposure: bool = True  # Lucas-Kanade (tracking rounds, sub-pixel step) sees the render at the query's
     # exposure: its grey levels given the query's mean and spread (pnp.matched_exposure)
     pnp_converged: float = 1e-4  # stop iterating when the pose moves less (radians + relative translation)
+    near_fraction: float = 0.2  # every render leaves out the Gaussians nearer to the camera than this fraction of
+    # the median depth of those in view: floaters in the free space between the mapping photos' paths, which no
+    # training view saw up close, cover the render at a query's pose off those paths (castle_p19 `pnp` 12.40 ->
+    # 2.86 cm on the localization table's map, RedKitchen and herzjesu unchanged; docs/benchmarks.md); 0: off
     min_alpha: float = 0.95  # lift only keypoints where the render is opaque ...
     max_depth_jump: float = 0.05  # ... and the depth varies by less than this fraction over the 3x3 pixels around
     subpixel_px: float = 1.5  # refine matched query keypoints to sub-pixel by Lucas-Kanade from the render, moving
@@ -148,6 +152,8 @@ class LocalizerConf:
             raise InputError("topk, max_refine and pnp_iterations must be >= 1")
         if self.photos < 0 or self.photo_retrieved < 0:
             raise InputError(f"photos and photo_retrieved must be >= 0, got {self.photos}, {self.photo_retrieved}")
+        if not 0.0 <= self.near_fraction < 1.0:
+            raise InputError(f"near_fraction must be in [0, 1), got {self.near_fraction}")
         if (self.max_side is not None and self.max_side < 16) or self.filter_max_side < 16:
             raise InputError("max_side and filter_max_side must be >= 16 pixels")
         if not 0.0 <= self.icomma.lambda_match <= 1.0:

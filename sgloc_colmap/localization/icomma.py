@@ -101,7 +101,8 @@ def refine_icomma(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray,
         omega = torch.zeros(3, requires_grad=True)
         if depth_scale is None:
             with torch.no_grad():
-                depth = splat_map.render(pose, view.camera, identity=False, backend=conf.backend)["depth"]
+                depth = splat_map.render(pose, view.camera, identity=False, backend=conf.backend,
+                                         near_fraction=conf.near_fraction)["depth"]
             visible = depth[depth > 0]
             depth_scale = float(visible.median()) if visible.numel() else 1.0
         optimizer = torch.optim.Adam([{"params": [rho], "lr": ic.lr_translation * depth_scale},
@@ -116,7 +117,8 @@ def refine_icomma(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray,
                 best_loss, stale = float("inf"), 0  # the loss changed with the matches: compare within a round
             start = time.perf_counter()
             current = apply_increment(torch.cat([rho, omega]), pose, depth_scale)
-            rgb = splat_map.render(current, view.camera, identity=False, backend=conf.backend)["rgb"]
+            rgb = splat_map.render(current, view.camera, identity=False, backend=conf.backend,
+                                   near_fraction=conf.near_fraction)["rgb"]
             loss = torch.mean((rgb - target) ** 2)
             if match.active:
                 loss = lam * match.loss(current) + (1.0 - lam) * loss

@@ -297,7 +297,8 @@ class Localizer:
     def render_psnr(self, frame: Frame, cam_from_world: np.ndarray) -> float:
         """PSNR (dB) of the render at ``cam_from_world`` [4, 4], at the filter's resolution."""
         small = frame.scaled(self.conf.filter_max_side)
-        return psnr(render_numpy(self.map, cam_from_world, small.camera, self.conf.backend)["rgb"], small.image)
+        return psnr(render_numpy(self.map, cam_from_world, small.camera, self.conf.backend, self.conf.near_fraction)
+                    ["rgb"], small.image)
 
     # --- the entry point --------------------------------------------------------------------------------------
     def localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None = None,

@@ -165,7 +165,7 @@ def tracked_correspondences(splat_map: SplatMap, frame: Frame, cam_from_world: n
     by pyramidal Lucas-Kanade and keep the tracks that come back within ``conf.track_consistency_px``; with
     ``conf.match_exposure`` the render first takes the query's exposure (:func:`matched_exposure`)."""
     start = time.perf_counter()
-    render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend)
+    render = render_numpy(splat_map, cam_from_world, frame.camera, conf.backend, conf.near_fraction)
     start = tick(timings, "render", start)
     source, target = _gray(render["rgb"]), _gray(frame.image)
     mask = (render["alpha"] >= conf.min_alpha).astype(np.uint8)

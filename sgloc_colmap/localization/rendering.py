@@ -10,14 +10,16 @@ from ..mapping import SplatMap
 
 
 def render_numpy(splat_map: SplatMap, cam_from_world: np.ndarray, camera: pycolmap.Camera,
-                 backend: str | None = None) -> dict[str, np.ndarray]:
-    """Render ``splat_map`` at ``cam_from_world`` [4, 4] into the pinhole ``camera``.
+                 backend: str | None = None, near_fraction: float = 0.0) -> dict[str, np.ndarray]:
+    """Render ``splat_map`` at ``cam_from_world`` [4, 4] into the pinhole ``camera``, without the Gaussians nearer
+    than ``near_fraction`` of the median depth of those in view (:meth:`SplatMap.render`).
 
     Returns:
         {"rgb": [H, W, 3] float32 in [0, 1], "depth": [H, W] z-depth (0 where empty), "alpha": [H, W]}.
     """
     with torch.no_grad():
-        out = splat_map.render(np.asarray(cam_from_world, dtype=np.float32), camera, identity=False, backend=backend)
+        out = splat_map.render(np.asarray(cam_from_world, dtype=np.float32), camera, identity=False, backend=backend,
+                               near_fraction=near_fraction)
     return {key: out[key].cpu().numpy() for key in ("rgb", "depth", "alpha")}
 
 

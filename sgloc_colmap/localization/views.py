@@ -4,7 +4,8 @@ round's render with its features and lifted keypoints.
 Semantic retrieval returns submap poses, a fixed set, and the queries of a batch mostly share one camera, so the
 filter and the first matcher round render the same (pose, camera) pairs again and again; rendering and extracting
 features from a render cost more than the matching itself on a CPU. A :class:`RenderedView` depends only on the
-pose, the camera (the query's working camera), the map's splats, the feature conf and the lifting thresholds, so
+pose, the camera (the query's working camera), the map's splats, the near culling, the feature conf and the lifting
+thresholds, so
 :class:`ViewCache` keeps it in memory (least recently used dropped first) and on disk
 (``MAP_DIR/cache/render_views/<key>.npz``; an entry is used only when it was made from the same splats file, by
 size and time, and the same weight files), and ``sgloc map``'s last step
@@ -73,7 +74,7 @@ def render_view(splat_map: SplatMap, cam_from_world: np.ndarray, camera: pycolma
                 matching: bool = True) -> RenderedView:
     """Render ``splat_map`` at ``cam_from_world`` [4, 4] into the pinhole ``camera``; with ``matching``, extract
     the render's features (``conf.feature_conf``) and lift them with the rendered depth."""
-    render = render_numpy(splat_map, cam_from_world, camera, conf.backend)
+    render = render_numpy(splat_map, cam_from_world, camera, conf.backend, conf.near_fraction)
     if not matching:
         return RenderedView(render["rgb"])
     rgb = quantized(render["rgb"])
@@ -113,7 +114,7 @@ class ViewCache:
     def key(self, cam_from_world: np.ndarray, camera: pycolmap.Camera, matching: bool) -> str:
         conf = self.conf
         parts = [np.round(np.asarray(cam_from_world, np.float64)[:3], 9).tolist(), _camera_key(camera),
-                 conf.backend, matching]
+                 conf.backend, matching] + ([conf.near_fraction] if conf.near_fraction else [])
         if matching:
             parts += [conf.feature_conf, conf.min_alpha, conf.max_depth_jump]
         return hashlib.blake2b(json.dumps(parts, sort_keys=True).encode(), digest_size=12).hexdigest()

@@ -19,12 +19,14 @@ from .gaussians import Splats
 
 
 def frustum_cull(means: Tensor, radii: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
-                 near_plane: float = 0.01) -> Tensor:
+                 near_plane: float = 0.01, near_fraction: float = 0.0) -> Tensor:
     """Indices of the Gaussians whose bounding sphere may reach the image (conservative).
 
     Args:
         means: [N, 3]; radii: [N] world-space radii (3 x the largest standard deviation).
         viewmat: [4, 4] world-to-camera; K: [3, 3].
+        near_fraction: also cull the Gaussians whose centre is nearer than this fraction of the median depth of
+            the centres in view (0: off), see :func:`render`.
     Returns:
         [M] int64 indices, increasing.
     """
@@ -40,7 +42,10 @@ def frustum_cull(means: Tensor, radii: Tensor, viewmat: Tensor, K: Tensor, width
         reach = radii / z_safe * (1.0 + u * u + v * v) + 3.0 / min(fx, fy)
         inside = ((u + reach > -cx / fx) & (u - reach < (width - cx) / fx)
                   & (v + reach > -cy / fy) & (v - reach < (height - cy) / fy))
-        return torch.nonzero(front & inside).squeeze(1)
+        keep = front & inside
+        if near_fraction > 0 and bool(keep.any()):
+            keep &= z > near_fraction * z[keep].median()
+        return torch.nonzero(keep).squeeze(1)
 
 
 def render(
@@ -55,6 +60,7 @@ def render(
     backend: str | None = None,
     ids: Tensor | None = None,
     rasterize_mode: str = "classic",
+    near_fraction: float = 0.0,
 ) -> dict[str, Any]:
     """Render one view.
 
@@ -72,6 +78,10 @@ def render(
         ids: [M] when the caller culled already: ``splats`` are then just those Gaussians and ``ids`` their rows
             in the map (returned as "ids"); None: cull here (:func:`frustum_cull`).
         rasterize_mode: "classic" or "antialiased" (the 2D mip filter, see :func:`sgloc_colmap.render.rasterize`).
+        near_fraction: leave out the Gaussians nearer to the camera than this fraction of the median depth of
+            those in view (0: none; ignored with ``ids``). A map has Gaussians in the free space between the
+            paths of its training views that none of them saw from close by; a camera off those paths (a query's)
+            can sit right behind one, and it covers the render.
 
     Returns:
         dict with "rgb" [H, W, 3] (not clamped), "depth" [H, W] (expected depth, 0 where nothing was hit),
@@ -79,7 +89,8 @@ def render(
         (the Gaussians given to the rasterizer: the rows of meta's per-Gaussian tensors).
     """
     if ids is None:
-        ids = frustum_cull(splats.means, 3.0 * splats.scales.amax(dim=-1), viewmat, K, width, height)
+        ids = frustum_cull(splats.means, 3.0 * splats.scales.amax(dim=-1), viewmat, K, width, height,
+                           near_fraction=near_fraction)
         splats = splats.subset(ids)
     viewmats = viewmat[None].to(splats.means)
     cam_centres = torch.linalg.inv(viewmats)[:, :3, 3]

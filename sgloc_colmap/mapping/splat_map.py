@@ -144,7 +144,7 @@ class SplatMap:
 
     def render(self, cam_from_world: pycolmap.Rigid3d | np.ndarray | Tensor, camera: pycolmap.Camera,
                identity: bool = True, background: Tensor | None = None,
-               backend: str | None = None) -> dict[str, Tensor]:
+               backend: str | None = None, near_fraction: float = 0.0) -> dict[str, Tensor]:
         """Render the map into a pinhole camera.
 
         Pixel convention: COLMAP (centre of the top-left pixel at (0.5, 0.5)); the image is camera.width x
@@ -158,6 +158,8 @@ class SplatMap:
             identity: also render the identity channels and the instance map.
             background: [3] colour behind the Gaussians (default black).
             backend: renderer backend (None: automatic).
+            near_fraction: leave out the Gaussians nearer than this fraction of the median depth of those in
+                view (:func:`.rendering.render`; 0: none).
 
         Returns:
             dict with "rgb" [H, W, 3] in [0, 1], "depth" [H, W] (expected depth, 0 where empty), "alpha" [H, W],
@@ -175,7 +177,7 @@ class SplatMap:
         K = torch.as_tensor(intrinsics_matrix(camera), dtype=torch.float32, device=device)
         with_identity = identity and self.splats.identity is not None and self.splats.identity.shape[1] > 0
         out = render(self.splats, viewmat, K, camera.width, camera.height, self.sh_degree, background,
-                     with_identity, backend, rasterize_mode=self.rasterize_mode)
+                     with_identity, backend, rasterize_mode=self.rasterize_mode, near_fraction=near_fraction)
         result = {"rgb": out["rgb"].clamp(0.0, 1.0), "depth": out["depth"], "alpha": out["alpha"]}
         if with_identity:
             result["identity"] = out["identity"]
