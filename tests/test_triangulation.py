@@ -65,3 +65,22 @@ def test_triangulation_at_reduced_resolution(tmp_path):
                           num_neighbors=2, max_side=384)
     assert reconstruction.num_points3D() > 300
     assert reconstruction.compute_mean_reprojection_error() < 3.0  # full-resolution pixels
+
+
+def test_triangulation_benchmark_runs_the_command_beside_hloc(tmp_path, capsys):
+    """benchmarks.triangulation: each method a fresh process on the localization benchmark's mapping split, the
+    models written where the table says, one row per method."""
+    from benchmarks import triangulation as bench
+    from recipes import hloc_reference
+
+    shared_dataset("herzjesu_p8")
+    with_hloc = hloc_reference.import_hloc() is not None
+    bench.main(["--datasets", "herzjesu", "--features", "sift", "--num-neighbors", "2", "--work-dir", str(tmp_path)]
+               + (["--hloc"] if with_hloc else []))
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| herzjesu |")]
+    assert len(rows) == 1 + with_hloc and "--features sift" in rows[0]
+    sgloc = load_reconstruction(tmp_path / "herzjesu" / "sift")
+    assert sgloc.num_reg_images() == 4 and sgloc.num_points3D() > 100  # the even images of herzjesu_p8
+    assert f"{sgloc.num_points3D():,}" in rows[0]
+    if with_hloc:
+        assert load_reconstruction(tmp_path / "herzjesu" / "hloc" / "sfm").num_points3D() > 50

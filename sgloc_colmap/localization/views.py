@@ -5,8 +5,7 @@ Semantic retrieval returns submap poses, a fixed set, and the queries of a batch
 filter and the first matcher round render the same (pose, camera) pairs again and again; rendering and extracting
 features from a render cost more than the matching itself on a CPU. A :class:`RenderedView` depends only on the
 pose, the camera (the query's working camera), the map's splats, the near culling, the feature conf and the lifting
-thresholds, so
-:class:`ViewCache` keeps it in memory (least recently used dropped first) and on disk
+thresholds, so :class:`ViewCache` keeps it in memory (least recently used dropped first) and on disk
 (``MAP_DIR/cache/render_views/<key>.npz``; an entry is used only when it was made from the same splats file, by
 size and time, and the same weight files), and ``sgloc map``'s last step
 (:meth:`.localizer.Localizer.precompute_views`) makes the views of every submap for the cameras of the mapping
