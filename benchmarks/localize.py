@@ -147,16 +147,25 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
 def prepare(name: str, work: Path, args: argparse.Namespace) -> Prepared:
     if name == "demo":
         return prepare_demo(work, args)
+    model, images, queries, mapping = real_split(name)
+    if name == "7scenes":
+        return prepare_project(work, args, model, images, queries, mapping[::args.map_every],
+                               model.parent if args.depth_maps else None)
+    return prepare_project(work, args, model, images, queries, mapping)
+
+
+def real_split(name: str) -> tuple[Path, Path, list[str], list[str]]:
+    """(ground-truth model, image folder, query names, mapping names) of a real dataset's split: RedKitchen frames
+    400-495 queried, 0-395 mapped; castle / herzjesu the odd images queried, the even ones mapped."""
     if name == "7scenes":
         model = DATASETS_DIR / "7scenes_redkitchen" / "sfm_pgt"
         names = sorted(im.name for im in load_reconstruction(model).images.values())
         frame = {n: int(n.split("frame-")[1][:6]) for n in names}
-        mapping = [n for n in names if frame[n] <= 395][::args.map_every]
-        return prepare_project(work, args, model, model.parent, [n for n in names if 400 <= frame[n] <= 495],
-                               mapping, model.parent if args.depth_maps else None)
+        return (model, model.parent, [n for n in names if 400 <= frame[n] <= 495],
+                [n for n in names if frame[n] <= 395])
     folder = DATASETS_DIR / {"castle": "castle_p19", "herzjesu": "herzjesu_p8"}[name]
     names = sorted(im.name for im in load_reconstruction(folder / "gt").images.values())
-    return prepare_project(work, args, folder / "gt", folder / "images", names[1::2], names[0::2])
+    return folder / "gt", folder / "images", names[1::2], names[0::2]
 
 
 def mean_stages(entries: dict[str, Any]) -> dict[str, float]:

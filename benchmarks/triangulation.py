@@ -21,24 +21,11 @@ import sys
 import time
 from pathlib import Path
 
+from benchmarks.localize import DATASETS_DIR, ROOT, real_split
 from recipes import hloc_reference
 from recipes.colmap_project import posed_subset
 from sgloc_colmap.features import confs as feature_confs
 from sgloc_colmap.io import load_reconstruction
-
-ROOT = Path(__file__).resolve().parents[1]
-DATASETS_DIR = ROOT.parent / "shared" / "datasets"
-
-
-def mapping_split(name: str) -> tuple[Path, Path, list[str]]:
-    """(ground-truth model, image folder, mapping image names) of one of the localization benchmark's splits."""
-    if name == "7scenes":
-        model = DATASETS_DIR / "7scenes_redkitchen" / "sfm_pgt"
-        names = sorted(im.name for im in load_reconstruction(model).images.values())
-        return model, model.parent, [n for n in names if int(n.split("frame-")[1][:6]) <= 395]
-    folder = DATASETS_DIR / {"castle": "castle_p19", "herzjesu": "herzjesu_p8"}[name]
-    names = sorted(im.name for im in load_reconstruction(folder / "gt").images.values())
-    return folder / "gt", folder / "images", names[0::2]
 
 
 def timed(command: list[str]) -> float:
@@ -59,7 +46,7 @@ def model_row(model: Path) -> dict[str, float]:
 
 def run_dataset(name: str, work: Path, presets: list[str], num_neighbors: int,
                 hloc: Path | None) -> list[tuple[str, dict]]:
-    model, images, mapping = mapping_split(name)
+    model, images, _, mapping = real_split(name)
     posed = work / "posed"
     if not (posed / "images.txt").is_file():
         posed.mkdir(parents=True, exist_ok=True)
@@ -74,7 +61,7 @@ def run_dataset(name: str, work: Path, presets: list[str], num_neighbors: int,
     if hloc is not None:
         out = work / "hloc"
         shutil.rmtree(out, ignore_errors=True)
-        code = ("import sys; from pathlib import Path; from recipes import hloc_reference as h; "
+        code = ("from pathlib import Path; from recipes import hloc_reference as h; "
                 f"h.import_hloc({str(hloc)!r}); "
                 f"h.build_reference(Path({str(posed)!r}), Path({str(images)!r}), {mapping!r}, Path({str(out)!r}))")
         seconds = timed([sys.executable, "-c", code])

@@ -112,6 +112,7 @@ class ViewCache:
 
     def key(self, cam_from_world: np.ndarray, camera: pycolmap.Camera, matching: bool) -> str:
         conf = self.conf
+        # the near cut only when on: the renders of every Gaussian keep the keys they were stored under
         parts = [np.round(np.asarray(cam_from_world, np.float64)[:3], 9).tolist(), _camera_key(camera),
                  conf.backend, matching] + ([conf.near_fraction] if conf.near_fraction else [])
         if matching:
