@@ -42,11 +42,11 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     thread pools sized to the free cores; pnp+photos-disk matches by DISK + LightGlue and finishes through the
     source model as is."""
     fast, disk = localizer_conf("pnp+photos"), localizer_conf("pnp+photos-disk")
-    assert (fast.features, fast.finish_features, fast.pnp_iterations, fast.num_threads) == (
-        "sift", "sift-dense", 2, "auto")
+    assert (fast.features, fast.finish_features, fast.pnp_iterations, fast.pnp_pool_rounds, fast.num_threads) == (
+        "sift", "sift-dense", 4, 2, "auto")
     assert fast.photo_guided_ratio == 0.8 and disk.photo_guided_ratio == 0.9
     assert disk.features == disk.finish_features == "disk+lightglue" and disk.photo_features is None
-    assert (disk.photos, disk.accept_inliers, disk.pnp_iterations) == (3, 50, 3)
+    assert (disk.photos, disk.accept_inliers, disk.pnp_iterations, disk.pnp_pool_rounds) == (3, 50, 3, 1)
     # the finish on the render rounds' keypoints needs their features
     assert localizer_conf("pnp+photos-disk", photo_query_features="working").finish_features == "disk+lightglue"
     assert localizer_conf("pnp+photos", photo_features="sift",
@@ -65,6 +65,7 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     (lambda: localizer_conf("pnp+photo"), r"unknown localizer preset 'pnp\+photo' \(did you mean 'pnp\+photos'\?\)"),
     (lambda: localizer_conf(["pnp"]), "a preset name, a dict of fields or a LocalizerConf"),
     (lambda: localizer_conf({"near_fraction": 1.0}), r"near_fraction must be in \[0, 1\)"),
+    (lambda: localizer_conf({"pnp_pool_rounds": 0}), "pnp_iterations and pnp_pool_rounds must be >= 1"),
     (lambda: mapping_conf("cpu", iterations=2.5), "'iterations' expects int"),
     (lambda: mapping_conf("cpu", densify_until_fraction=1.5), "fractions of the run must be in \\[0, 1\\]"),
     (lambda: mapping_conf("cpu", densify_every_iterations=0), "periods in iterations must be >= 1"),

@@ -19,7 +19,8 @@ from sgloc_colmap.io import matrix_from_rigid, rigid_from_matrix
 from sgloc_colmap.localization import Frame, Localizer, LocalizerConf, keep_mask, make_conf, refine_icomma, refine_pnp
 from sgloc_colmap.localization import localizer as localizer_module
 from sgloc_colmap.localization.geometry import apply_increment, lift, project
-from sgloc_colmap.localization.pnp import matched_exposure
+from sgloc_colmap.localization import pnp as pnp_module
+from sgloc_colmap.localization.pnp import estimate_pose, matched_exposure
 from sgloc_colmap.localization.rendering import render_numpy
 from sgloc_colmap.mapping import SplatMap
 from sgloc_colmap.threads import limit_threads
@@ -87,6 +88,35 @@ def test_pnp_recovers_a_perturbed_pose(splat_map):
     assert result.success, result.reason
     assert result.num_inliers >= 50 and result.inlier_mask.sum() == result.num_inliers
     assert t1 < 0.01 and r1 < 0.3, (t0, r0, t1, r1)
+
+
+def test_pnp_pools_the_last_refining_rounds(splat_map, monkeypatch):
+    """The pose is the PnP of the last ``pnp_pool_rounds`` tracking rounds' 2D-3D matches together; with 1, that
+    of the last round alone."""
+    image, gt = query(splat_map, 2.5)
+    start = perturb(gt, 0.08, 4.0, seed=1)
+    frame = Frame(image, camera())
+    rounds = []
+    real = pnp_module.tracked_correspondences
+
+    def recorded(*args, **kwargs):
+        rounds.append(real(*args, **kwargs))
+        return rounds[-1]
+
+    monkeypatch.setattr(pnp_module, "tracked_correspondences", recorded)
+    for pool in (2, 1):
+        rounds.clear()
+        conf = make_conf(pnp_iterations=4, pnp_pool_rounds=pool, pnp_converged=0.0)  # every round runs
+        result = refine_pnp(splat_map, frame, start, conf)
+        assert result.success and result.iterations == 4 and len(rounds) == 3, result.reason
+        used = rounds[-pool:]
+        expected = estimate_pose(np.concatenate([c.points2D for c in used]),
+                                 np.concatenate([c.points3D for c in used]), frame.camera, conf.pnp_max_error)
+        assert np.allclose(result.cam_from_world, matrix_from_rigid(expected["cam_from_world"]))
+        assert result.num_inliers == expected["num_inliers"] == result.inlier_mask.sum()
+        assert len(result.inlier_mask) == sum(len(c.points2D) for c in used)
+        t, r = errors(result.cam_from_world, gt)
+        assert t < 0.01 and r < 0.3, (pool, t, r)
 
 
 def test_matched_exposure_gives_the_render_the_querys_grey_levels():

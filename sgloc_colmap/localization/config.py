@@ -66,8 +66,12 @@ class LocalizerConf:
     accept_psnr_gain: float = 0.0  # ... and its refined render beats its coarse render by at least this (dB)
     min_inliers: int = 12  # a PnP pose with fewer inliers is a failure
     # PnP refinement (see :mod:`.pnp`)
-    pnp_iterations: int = 2  # render -> match (or track) -> lift -> PnP rounds, each from the new pose (on the
-    # anti-aliased maps a second tracking round moves no dataset's median beyond its spread, and costs a render)
+    pnp_iterations: int = 4  # render -> match (or track) -> lift -> PnP rounds, each from the new pose (one
+    # matcher round, then tracking rounds: herzjesu's pose moves by 5e-4 to 1e-3 in its third round, still its
+    # error's size; 4 and the last 2 pooled against 2: `pnp` herzjesu 1.08 -> 0.74 cm, RedKitchen 0.36 -> 0.38,
+    # castle 2.86 -> 4.49 on the localization table's maps, the same way on two other builds; docs/benchmarks.md)
+    pnp_pool_rounds: int = 2  # the pose from the last this many refining rounds' 2D-3D matches together (1: the
+    # last round's alone), see pnp.refine_pnp
     pnp_max_error: float = 3.0  # RANSAC threshold, pixels of the working resolution
     max_match_rounds: int = 2  # matcher rounds allowed before one reaches min_inliers
     pnp_track: bool = True  # rounds after the first track render corners by Lucas-Kanade instead of matching
@@ -148,8 +152,8 @@ class LocalizerConf:
         """Raise InputError for values that cannot work."""
         if self.refine not in REFINE_MODES:
             raise InputError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
-        if self.topk < 1 or self.max_refine < 1 or self.pnp_iterations < 1:
-            raise InputError("topk, max_refine and pnp_iterations must be >= 1")
+        if self.topk < 1 or self.max_refine < 1 or self.pnp_iterations < 1 or self.pnp_pool_rounds < 1:
+            raise InputError("topk, max_refine, pnp_iterations and pnp_pool_rounds must be >= 1")
         if self.photos < 0 or self.photo_retrieved < 0:
             raise InputError(f"photos and photo_retrieved must be >= 0, got {self.photos}, {self.photo_retrieved}")
         if not 0.0 <= self.near_fraction < 1.0:
@@ -187,10 +191,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pnp+photos": {"refine": "pnp", "photos": 3},
     # DISK + LightGlue against the renders and the photos (these through the source model as is: one triangulated
     # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at 5-10x the time; its
-    # second tracking round puts 15 of RedKitchen's 20 queries closer (the same median); DISK's guided finish keeps
-    # the ratio 0.9 it was measured with
+    # second tracking round puts 15 of RedKitchen's 20 queries closer (the same median); DISK's guided finish and
+    # its rounds keep the settings they were measured with (ratio 0.9; three rounds, the last one's pose)
     "pnp+photos-disk": {"refine": "pnp", "photos": 3, "features": "disk+lightglue", "accept_inliers": 50,
-                        "photo_features": None, "photo_guided_ratio": 0.9, "pnp_iterations": 3},
+                        "photo_features": None, "photo_guided_ratio": 0.9, "pnp_iterations": 3,
+                        "pnp_pool_rounds": 1},
     "icomma": {"refine": "icomma"},
     "none": {"refine": "none"},
     "coarse": {"refine": "none", "filter": False},  # retrieval's top-1 pose, no rendering at all

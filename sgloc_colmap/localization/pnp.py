@@ -47,9 +47,10 @@ class Correspondences:
 
 @dataclass
 class PnPResult:
-    """The refined pose ``cam_from_world`` [4, 4] and the inliers of its last round (``inlier_mask`` [M] over that
-    round's 2D-3D matches); ``match_inliers`` / ``num_matches`` are those of the matcher round, which rank
-    candidates; rounds run; why it failed (``reason``; None on success); seconds per step."""
+    """The refined pose ``cam_from_world`` [4, 4] and the inliers of its last PnP (``inlier_mask`` [M] over that
+    PnP's 2D-3D matches: the last round's, or the pooled rounds'); ``match_inliers`` / ``num_matches`` are those of
+    the matcher round, which rank candidates; rounds run; why it failed (``reason``; None on success); seconds per
+    step."""
 
     cam_from_world: np.ndarray
     num_inliers: int = 0
@@ -207,10 +208,16 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
     while a round finds at least half of them; the refinement fails when none succeeds. Then tracking rounds
     (``conf.pnp_track``) or matcher rounds follow; one that finds fewer than ``conf.min_inliers``, or no pose,
     ends the iterations and keeps the previous pose; one that moves the pose by less than ``conf.pnp_converged``
-    (radians + translation relative to the scene depth) is the last.
+    (radians + translation relative to the scene depth) is the last. With ``conf.pnp_pool_rounds`` > 1 the pose
+    returned is the PnP of the last that many refining rounds' 2D-3D matches together (when two or more ran): each
+    round's render errs at the sub-pixel level in its own way, so from round to round the pose wanders about the
+    one the map supports instead of settling (RedKitchen: 1e-3 to 1e-2 per round, herzjesu 2e-4, in
+    ``pose_change`` units), and the pooled PnP averages the last rounds' errors where the last round alone keeps
+    its own.
     """
     result = PnPResult(np.asarray(cam_from_world, dtype=np.float64), reason="no round ran")
     pose = result.cam_from_world
+    refining: list[Correspondences] = []  # the 2D-3D matches of the refining rounds that gave a pose
     for iteration in range(1, conf.pnp_iterations + 1):
         matched = result.success  # a matcher round has succeeded: this round refines
         if matched and conf.pnp_track:
@@ -225,6 +232,8 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
         num_inliers = 0 if ret is None else int(ret["num_inliers"])
         if matched and num_inliers < conf.min_inliers:
             break
+        if matched:
+            refining.append(corr)
         if not matched:
             if ret is None or num_inliers < max(result.match_inliers, 4):
                 if iteration == 1:
@@ -242,4 +251,18 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
         pose = new
         if result.success and change < conf.pnp_converged:
             break
+    if conf.pnp_pool_rounds > 1 and len(refining) >= 2:
+        _pool(result, refining[-conf.pnp_pool_rounds:], frame, conf)
     return result
+
+
+def _pool(result: PnPResult, rounds: list[Correspondences], frame: Frame, conf: LocalizerConf) -> None:
+    """``result``'s pose, inliers and mask from the PnP of ``rounds``' 2D-3D matches together (kept as they
+    are when that PnP finds no pose with ``conf.min_inliers`` inliers)."""
+    start = time.perf_counter()
+    ret = estimate_pose(np.concatenate([c.points2D for c in rounds]), np.concatenate([c.points3D for c in rounds]),
+                        frame.camera, conf.pnp_max_error)
+    tick(result.timings, "pnp", start)
+    if ret is not None and ret["num_inliers"] >= conf.min_inliers:
+        result.cam_from_world, result.num_inliers = matrix_from_rigid(ret["cam_from_world"]), int(ret["num_inliers"])
+        result.inlier_mask = np.asarray(ret["inlier_mask"], dtype=bool)
