@@ -18,8 +18,8 @@ from sgloc_colmap.evaluate import pose_errors
 from sgloc_colmap.io import matrix_from_rigid, rigid_from_matrix
 from sgloc_colmap.localization import Frame, Localizer, LocalizerConf, keep_mask, make_conf, refine_icomma, refine_pnp
 from sgloc_colmap.localization import localizer as localizer_module
-from sgloc_colmap.localization.geometry import apply_increment, lift, project
 from sgloc_colmap.localization import pnp as pnp_module
+from sgloc_colmap.localization.geometry import apply_increment, lift, project
 from sgloc_colmap.localization.pnp import estimate_pose, matched_exposure
 from sgloc_colmap.localization.rendering import render_numpy
 from sgloc_colmap.mapping import SplatMap
