@@ -68,8 +68,9 @@ class LocalizerConf:
     # PnP refinement (see :mod:`.pnp`)
     pnp_iterations: int = 4  # render -> match (or track) -> lift -> PnP rounds, each from the new pose (one
     # matcher round, then tracking rounds: herzjesu's pose moves by 5e-4 to 1e-3 in its third round, still its
-    # error's size; 4 and the last 2 pooled against 2: `pnp` herzjesu 1.08 -> 0.74 cm, RedKitchen 0.36 -> 0.38,
-    # castle 2.86 -> 4.49 on the localization table's maps, the same way on two other builds; docs/benchmarks.md)
+    # error's size; 4 and the last 2 pooled against 2, over four builds of the localization table's maps: `pnp`
+    # herzjesu 0.98-1.08 -> 0.71-0.81 cm (hloc 0.93), RedKitchen 0.35-0.42 -> 0.35-0.40, castle below hloc's
+    # 8.40 either way; two more renders a query, docs/benchmarks.md)
     pnp_pool_rounds: int = 2  # the pose from the last this many refining rounds' 2D-3D matches together (1: the
     # last round's alone), see pnp.refine_pnp
     pnp_max_error: float = 3.0  # RANSAC threshold, pixels of the working resolution
