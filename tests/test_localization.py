@@ -91,8 +91,9 @@ def test_pnp_recovers_a_perturbed_pose(splat_map):
 
 
 def test_pnp_pools_the_last_refining_rounds(splat_map, monkeypatch):
-    """The pose is the PnP of the last ``pnp_pool_rounds`` tracking rounds' 2D-3D matches together; with 1, that
-    of the last round alone."""
+    """The pose is the PnP of the last ``pnp_pool_rounds`` tracking rounds' 2D-3D matches together, the first
+    tracking round (rendered at the matcher round's pose) left out; with 1, or with only one round after the first,
+    that of the last round alone."""
     image, gt = query(splat_map, 2.5)
     start = perturb(gt, 0.08, 4.0, seed=1)
     frame = Frame(image, camera())
@@ -104,19 +105,19 @@ def test_pnp_pools_the_last_refining_rounds(splat_map, monkeypatch):
         return rounds[-1]
 
     monkeypatch.setattr(pnp_module, "tracked_correspondences", recorded)
-    for pool in (2, 1):
+    for iterations, pool, num_used in ((5, 3, 3), (4, 2, 2), (4, 1, 1), (3, 2, 1)):
         rounds.clear()
-        conf = make_conf(pnp_iterations=4, pnp_pool_rounds=pool, pnp_converged=0.0)  # every round runs
+        conf = make_conf(pnp_iterations=iterations, pnp_pool_rounds=pool, pnp_converged=0.0)  # every round runs
         result = refine_pnp(splat_map, frame, start, conf)
-        assert result.success and result.iterations == 4 and len(rounds) == 3, result.reason
-        used = rounds[-pool:]
+        assert result.success and result.iterations == iterations and len(rounds) == iterations - 1, result.reason
+        used = rounds[-num_used:]
         expected = estimate_pose(np.concatenate([c.points2D for c in used]),
                                  np.concatenate([c.points3D for c in used]), frame.camera, conf.pnp_max_error)
         assert np.allclose(result.cam_from_world, matrix_from_rigid(expected["cam_from_world"]))
         assert result.num_inliers == expected["num_inliers"] == result.inlier_mask.sum()
         assert len(result.inlier_mask) == sum(len(c.points2D) for c in used)
         t, r = errors(result.cam_from_world, gt)
-        assert t < 0.01 and r < 0.3, (pool, t, r)
+        assert t < 0.01 and r < 0.3, (iterations, pool, t, r)
 
 
 def test_matched_exposure_gives_the_render_the_querys_grey_levels():

@@ -71,8 +71,8 @@ class LocalizerConf:
     # error's size; 4 and the last 2 pooled against 2, over four builds of the localization table's maps: `pnp`
     # herzjesu 0.98-1.08 -> 0.71-0.81 cm (hloc 0.93), RedKitchen 0.35-0.42 -> 0.35-0.40, castle below hloc's
     # 8.40 either way; two more renders a query, docs/benchmarks.md)
-    pnp_pool_rounds: int = 2  # the pose from the last this many refining rounds' 2D-3D matches together (1: the
-    # last round's alone), see pnp.refine_pnp
+    pnp_pool_rounds: int = 2  # the pose from the last this many refining rounds' 2D-3D matches together, the
+    # first one left out (1: the last round's alone), see pnp.refine_pnp
     pnp_max_error: float = 3.0  # RANSAC threshold, pixels of the working resolution
     max_match_rounds: int = 2  # matcher rounds allowed before one reaches min_inliers
     pnp_track: bool = True  # rounds after the first track render corners by Lucas-Kanade instead of matching

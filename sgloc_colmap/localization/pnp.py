@@ -209,11 +209,12 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
     (``conf.pnp_track``) or matcher rounds follow; one that finds fewer than ``conf.min_inliers``, or no pose,
     ends the iterations and keeps the previous pose; one that moves the pose by less than ``conf.pnp_converged``
     (radians + translation relative to the scene depth) is the last. With ``conf.pnp_pool_rounds`` > 1 the pose
-    returned is the PnP of the last that many refining rounds' 2D-3D matches together (when two or more ran): each
-    round's render errs at the sub-pixel level in its own way, so from round to round the pose wanders about the
-    one the map supports instead of settling (RedKitchen: 1e-3 to 1e-2 per round, herzjesu 2e-4, in
-    ``pose_change`` units), and the pooled PnP averages the last rounds' errors where the last round alone keeps
-    its own.
+    returned is the PnP of the last that many refining rounds' 2D-3D matches together, the first refining round
+    left out (its render is made at the matcher round's pose, still far off: herzjesu 0.93 cm pooled with it
+    against 0.76 without, docs/benchmarks.md): each round's render errs at the sub-pixel level in its own way, so
+    from round to round the pose wanders about the one the map supports instead of settling (RedKitchen: 1e-3 to
+    1e-2 per round, herzjesu 2e-4, in ``pose_change`` units), and the pooled PnP averages the last rounds' errors
+    where the last round alone keeps its own.
     """
     result = PnPResult(np.asarray(cam_from_world, dtype=np.float64), reason="no round ran")
     pose = result.cam_from_world
@@ -251,8 +252,9 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
         pose = new
         if result.success and change < conf.pnp_converged:
             break
-    if conf.pnp_pool_rounds > 1 and len(refining) >= 2:
-        _pool(result, refining[-conf.pnp_pool_rounds:], frame, conf)
+    pooled = refining[1:][-conf.pnp_pool_rounds:]
+    if len(pooled) >= 2:
+        _pool(result, pooled, frame, conf)
     return result
 
 
