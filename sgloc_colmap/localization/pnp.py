@@ -235,7 +235,7 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
             break
         if matched:
             refining.append(corr)
-        if not matched:
+        else:
             if ret is None or num_inliers < max(result.match_inliers, 4):
                 if iteration == 1:
                     result.reason = f"{len(corr.points2D)} liftable matches of {corr.num_matches}, no PnP pose"
