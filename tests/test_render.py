@@ -13,11 +13,13 @@ from sgloc_colmap.errors import InputError
 from sgloc_colmap.render import (
     ENV_VAR,
     apply_smoothing_filter_3d,
+    backend_cpu,
     rasterize,
     screen_space_grads,
     select_backend,
     smoothing_filter_3d,
 )
+from sgloc_colmap.render.projection import project_gaussians
 from sgloc_colmap.render.sh import sh_bases
 from sgloc_colmap.render.synthetic import Scene, random_scene
 
@@ -73,13 +75,38 @@ def test_forward_parity(n, width, height, channels, cameras):
 @pytest.mark.parametrize("mode", ["classic", "antialiased"])
 def test_render_without_gradients_is_the_training_forward(mode):
     # the no-gradient kernel (vectorised over 4x4 pixel blocks) against the one whose per-pixel cache the backward
-    # pass reads: image sides that are not multiples of the block or the tile, two cameras, 19 channels
-    scene = random_scene(1500, 97, 71, channels=19, n_cameras=2, seed=5)
+    # pass reads: image sides that are not multiples of the block or the tile, two cameras, 19 channels; float64,
+    # since the two also project differently (numba in float64 / autograd in the inputs' dtype)
+    scene = random_scene(1500, 97, 71, channels=19, n_cameras=2, seed=5, dtype=torch.float64)
     (c_image, a_image, _), _ = _render(scene, "cpu", rasterize_mode=mode)
     (c_train, a_train, _), _ = _render(scene, "cpu", requires_grad=True, rasterize_mode=mode)
     assert (c_image - c_train.detach()).abs().max() < 1e-6
     assert (a_image - a_train.detach()).abs().max() < 1e-6
     assert a_image.mean() > 0.5
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-10), (torch.float32, 1e-4)])
+def test_projection_without_gradients_matches_the_reference(dtype, tol):
+    # the cpu backend's numba projection (renders without a gradient) against the autograd one, culled cases too:
+    # behind the camera, beyond the far plane, off-screen, below the radius clip
+    scene = random_scene(2000, 96, 72, n_cameras=2, seed=21, dtype=dtype)
+    scene.means[:50, 2] = -scene.means[:50, 2]
+    scene.means[50:100, 0] += 100.0
+    scene.means[100:150, 2] += 1e4
+    scene.scales[150:200] *= 1e-3  # radius 2: the low-pass' own
+    scene.quats[200:250] *= 7.0  # not normalised
+    args = (scene.means, scene.quats, scene.scales, scene.viewmats, scene.Ks, scene.width, scene.height, 0.01, 1e3,
+            0.3, 2.0)
+    for compensate in (False, True):
+        ref = project_gaussians(*args, compensate=compensate)
+        fast = backend_cpu.project_gaussians(*args, compensate=compensate)
+        assert torch.equal(fast.radii, ref.radii)
+        assert (ref.radii[:, :200] == 0).all() and (ref.radii > 0).float().mean() > 0.5
+        for name in ("means2d", "conics", "depths", "cam_centres") + (("compensations",) if compensate else ()):
+            a, b = getattr(fast, name), getattr(ref, name)
+            assert a.dtype == dtype and a.shape == b.shape, name
+            assert (a - b).abs().max() <= tol * max(1.0, float(b.abs().max())), name
+        assert (fast.compensations is None) == (not compensate)
 
 
 @pytest.mark.parametrize("mode", ["D", "ED", "RGB+D", "RGB+ED"])
@@ -477,6 +504,7 @@ def _bad(**changes):
         ({"colors": torch.zeros(10, 3, dtype=torch.float64)}, "colors must have the dtype"),
         ({"means": torch.full((10, 3), float("nan"))}, r"means \(shape \[N, 3\]\) contains non-finite"),
         ({"scales": torch.full((10, 3), float("inf"))}, r"scales \(shape \[N, 3\]\) contains non-finite"),
+        ({"colors": torch.tensor([[float("inf"), 0.0, float("-inf")]]).repeat(10, 1)}, "colors .* non-finite"),
         ({"viewmats": torch.zeros(1, 4, 4)}, "viewmats .* must be invertible"),
         ({"opacities": torch.full((10,), 2.0)}, r"opacities .* \[0, 1\]"),
         ({"width": 0}, "width must be a positive int"),
@@ -491,6 +519,12 @@ def test_bad_input_raises_value_error(changes, match):
     args, kwargs = _bad(**changes)
     with pytest.raises(ValueError, match=match):
         rasterize(**args, **kwargs, backend="cpu")
+
+
+def test_finite_values_whose_sum_overflows_are_accepted():
+    args, _ = _bad(colors=torch.full((10, 3), 3e38))  # the validation's fast test (a float32 sum) overflows here
+    colors, _, _ = rasterize(**args, backend="cpu")
+    assert torch.isfinite(colors).all() and colors.max() > 1e37
 
 
 # -------------------------------------------------------------------------------------------- gsplat (CUDA)

@@ -51,10 +51,10 @@ class Splats:
     def __len__(self) -> int:
         return self.means.shape[0]
 
-    def subset(self, ids: Tensor) -> Splats:
-        """The Gaussians ``ids`` [M] (differentiable gather)."""
+    def subset(self, ids: Tensor, identity: bool = True) -> Splats:
+        """The Gaussians ``ids`` [M] (differentiable gather); without their identities unless ``identity``."""
         return Splats(self.means[ids], self.quats[ids], self.scales[ids], self.opacities[ids], self.sh[ids],
-                      None if self.identity is None else self.identity[ids])
+                      self.identity[ids] if identity and self.identity is not None else None)
 
 
 def activate(params: dict[str, Tensor], filter_3d: Tensor | None = None) -> Splats:

@@ -91,7 +91,7 @@ def render(
     if ids is None:
         ids = frustum_cull(splats.means, 3.0 * splats.scales.amax(dim=-1), viewmat, K, width, height,
                            near_fraction=near_fraction)
-        splats = splats.subset(ids)
+        splats = splats.subset(ids, identity=with_identity)
     viewmats = viewmat[None].to(splats.means)
     cam_centres = torch.linalg.inv(viewmats)[:, :3, 3]
     rgb = sh_to_rgb(sh_degree, splats.sh, splats.means, cam_centres)  # [1, N, 3]

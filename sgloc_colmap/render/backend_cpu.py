@@ -1,6 +1,8 @@
 """Fast CPU rasterizer: numba kernels for binning, compositing and its analytic backward pass.
 
-Only the 2D part runs here (projection stays in PyTorch, so camera gradients come from autograd):
+The projection to 2D stays in PyTorch when anything needs a gradient (camera gradients come from autograd); a
+render without one (the localizer's) projects with ``_project``, the same arithmetic fused into one pass per
+Gaussian (:func:`project_gaussians`). The 2D part:
 
 1. ``_bin``: Gaussians in depth order (one stable argsort) are appended to every tile their rectangle covers,
    so each tile list comes out depth-sorted without a per-tile sort.
@@ -40,7 +42,7 @@ from numba import njit, prange
 from torch import Tensor
 
 from .backend_torch import ALPHA_MAX, ALPHA_MIN, T_MIN
-from .projection import tile_grid
+from .projection import Projection, tile_grid
 
 # Numba's default OpenMP layer leaves its worker threads spinning after each parallel region; on a small CPU they
 # then take the cores from torch's own OpenMP pool and every torch op after a render ran ~10x slower (SSIM in
@@ -386,6 +388,82 @@ def _backward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, heig
             gid = flat_ids[s + j]
             for c in range(N_FIXED + d):
                 buf[gid, c] += local[j, c]
+
+
+@njit(parallel=True, cache=True)
+def _project(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d, radius_clip,
+             out_xy, out_conic, out_depth, out_radii, out_comp):
+    """:func:`sgloc_colmap.render.projection.project_gaussians` per Gaussian, in float64; culled entries stay 0."""
+    for cam in range(viewmats.shape[0]):
+        v = viewmats[cam].astype(np.float64)
+        fx, fy, cx, cy = float(Ks[cam, 0, 0]), float(Ks[cam, 1, 1]), float(Ks[cam, 0, 2]), float(Ks[cam, 1, 2])
+        lim_x_pos = (width - cx) / fx + 0.3 * (0.5 * width / fx)
+        lim_x_neg = cx / fx + 0.3 * (0.5 * width / fx)
+        lim_y_pos = (height - cy) / fy + 0.3 * (0.5 * height / fy)
+        lim_y_neg = cy / fy + 0.3 * (0.5 * height / fy)
+        for n in prange(means.shape[0]):
+            px, py, pz = float(means[n, 0]), float(means[n, 1]), float(means[n, 2])
+            x = v[0, 0] * px + v[0, 1] * py + v[0, 2] * pz + v[0, 3]
+            y = v[1, 0] * px + v[1, 1] * py + v[1, 2] * pz + v[1, 3]
+            z = v[2, 0] * px + v[2, 1] * py + v[2, 2] * pz + v[2, 3]
+            out_depth[cam, n] = z
+            if not (near_plane < z < far_plane):
+                continue
+            qw, qx, qy, qz = float(quats[n, 0]), float(quats[n, 1]), float(quats[n, 2]), float(quats[n, 3])
+            inv = 1.0 / max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)  # F.normalize's eps
+            qw, qx, qy, qz = qw * inv, qx * inv, qy * inv, qz * inv
+            sx, sy, sz = float(scales[n, 0]), float(scales[n, 1]), float(scales[n, 2])
+            # M = R(q) diag(s): the rotation's columns scaled
+            xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
+            wx, wy, wz = qw * qx, qw * qy, qw * qz
+            m00, m01, m02 = (1 - 2 * (yy + zz)) * sx, 2 * (xy - wz) * sy, 2 * (xz + wy) * sz
+            m10, m11, m12 = 2 * (xy + wz) * sx, (1 - 2 * (xx + zz)) * sy, 2 * (yz - wx) * sz
+            m20, m21, m22 = 2 * (xz - wy) * sx, 2 * (yz + wx) * sy, (1 - 2 * (xx + yy)) * sz
+            tx = min(max(x / z, -lim_x_neg), lim_x_pos)
+            ty = min(max(y / z, -lim_y_neg), lim_y_pos)
+            c00 = c01 = c11 = 0.0
+            for k in range(3):  # column k of W M, then of J W M
+                mk0, mk1, mk2 = (m00, m10, m20) if k == 0 else ((m01, m11, m21) if k == 1 else (m02, m12, m22))
+                w0 = v[0, 0] * mk0 + v[0, 1] * mk1 + v[0, 2] * mk2
+                w1 = v[1, 0] * mk0 + v[1, 1] * mk1 + v[1, 2] * mk2
+                w2 = v[2, 0] * mk0 + v[2, 1] * mk1 + v[2, 2] * mk2
+                u = fx / z * (w0 - tx * w2)
+                w = fy / z * (w1 - ty * w2)
+                c00 += u * u
+                c11 += w * w
+                c01 += u * w
+            det_orig = c00 * c11 - c01 * c01
+            c00 += eps2d
+            c11 += eps2d
+            det = c00 * c11 - c01 * c01
+            mx, my = fx * x / z + cx, fy * y / z + cy
+            b = 0.5 * (c00 + c11)
+            radius = math.ceil(3.0 * math.sqrt(max(b + math.sqrt(max(b * b - det, 0.01)), 0.0)))
+            if not (det > 0 and radius > radius_clip and mx + radius > 0 and mx - radius < width
+                    and my + radius > 0 and my - radius < height):
+                continue
+            out_xy[cam, n, 0], out_xy[cam, n, 1] = mx, my
+            out_conic[cam, n, 0], out_conic[cam, n, 1], out_conic[cam, n, 2] = c11 / det, -c01 / det, c00 / det
+            out_radii[cam, n] = radius
+            out_comp[cam, n] = math.sqrt(max(det_orig / det, 0.0))
+
+
+def project_gaussians(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int,
+                      height: int, near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3,
+                      radius_clip: float = 0.0, compensate: bool = False) -> Projection:
+    """:func:`sgloc_colmap.render.projection.project_gaussians` without gradients (same arguments, shapes and
+    culling; float64 inside, so values differ from the float32 reference by its round-off)."""
+    c, n = viewmats.shape[0], means.shape[0]
+    dtype = means.dtype
+    arrays = [t.detach().contiguous().numpy() for t in (means, quats, scales, viewmats, Ks)]
+    xy, conic = torch.zeros(c, n, 2, dtype=dtype), torch.zeros(c, n, 3, dtype=dtype)
+    depth, comp = torch.zeros(c, n, dtype=dtype), torch.zeros(c, n, dtype=dtype)
+    radii = torch.zeros(c, n, dtype=torch.int32)
+    _project(*arrays, width, height, float(near_plane), float(far_plane), float(eps2d), float(radius_clip),
+             xy.numpy(), conic.numpy(), depth.numpy(), radii.numpy(), comp.numpy())
+    cam_centres = torch.linalg.inv(viewmats.detach())[:, :3, 3]
+    return Projection(means2d=xy, conics=conic, depths=depth, radii=radii, cam_centres=cam_centres,
+                      compensations=comp if compensate else None)
 
 
 class _Tiles(NamedTuple):

@@ -6,6 +6,7 @@ expected shape, so that bad input never reaches a native kernel.
 
 from __future__ import annotations
 
+import math
 import numbers
 from typing import Optional
 
@@ -32,7 +33,9 @@ def _check_tensor(name: str, t: object, expected: str, ndim: Optional[int] = Non
 
 
 def _check_finite(name: str, t: Tensor, expected: str) -> None:
-    if t.numel() and not bool(torch.isfinite(t).all()):
+    # A finite sum means finite elements, and one reduction costs a fifth of the elementwise test; that test only
+    # decides when the sum is not finite (a NaN / inf, or finite values whose sum overflows).
+    if t.numel() and not math.isfinite(float(t.detach().sum())) and not bool(torch.isfinite(t).all()):
         raise InputError(f"{name} (shape {expected}) contains non-finite values (NaN or inf)")
 
 
