@@ -32,7 +32,7 @@ localize_sfm. Then sgloc's localize_sfm called as hloc's is on the exhaustive fi
 hloc's files``: hloc's result) and with the map (``sgloc pnp, hloc's files``, ``sgloc pnp+photos, hloc's files``).
 hloc's RANSAC is seeded here too (``config``), so its rows reproduce.
 
-Each mode runs its localizer preset as shipped (``pnp+photos``: two render rounds of pnp, then the photo finish,
+Each mode runs its localizer preset as shipped (``pnp+photos``: the render rounds of pnp, then the photo finish,
 sgloc_colmap.localization.photos, with the 3 mapping photos nearest to the refined pose and the 10 nearest to the
 coarse candidates, ``photo_retrieved``, its 3D points those of the map's own dense-SIFT triangulation of its source
 poses, made by ``sgloc map`` and counted in the build seconds).

@@ -116,6 +116,7 @@ def test_pnp_pools_the_last_refining_rounds(splat_map, monkeypatch):
         assert np.allclose(result.cam_from_world, matrix_from_rigid(expected["cam_from_world"]))
         assert result.num_inliers == expected["num_inliers"] == result.inlier_mask.sum()
         assert len(result.inlier_mask) == sum(len(c.points2D) for c in used)
+        np.testing.assert_array_equal(result.matches.points2D, np.concatenate([c.points2D for c in used]))
         t, r = errors(result.cam_from_world, gt)
         assert t < 0.01 and r < 0.3, (iterations, pool, t, r)
 
@@ -260,6 +261,12 @@ def test_frame_keeps_the_query_as_given_beside_its_pinhole_copies():
     assert frame.full.size != frame.raw.size  # resampled by the undistortion
     pinhole = Frame.from_query(image, camera(2 * WIDTH, 2 * HEIGHT), max_side=WIDTH)
     assert pinhole.raw is pinhole.full and pinhole.full is not pinhole
+    # working-frame pixels into the query's as given: the same rays there, through the distortion and the scale
+    points = np.array([[10.5, 7.25], [WIDTH - 3.0, HEIGHT / 2], [0.5, HEIGHT - 0.5]])
+    raw = frame.raw_pixels(points)
+    np.testing.assert_allclose(radial.cam_from_img(raw), frame.camera.cam_from_img(points), atol=1e-9)
+    np.testing.assert_allclose(pinhole.raw_pixels(points), 2 * points)
+    np.testing.assert_array_equal(pinhole.full.raw_pixels(points), points)
 
 
 def test_pnp_finished_by_icomma_steps(room_map, splat_map):
@@ -641,5 +648,30 @@ def test_a_structure_pose_stands_where_the_map_agrees_and_joins_the_photo_finish
     points_alone = alone.best.photos["num_points"]
     finish = pooled.best.photos
     assert finish["accepted"] and finish["num_points"] == points_alone + len(close.points2D)
+    t, r = errors(matrix_from_rigid(pooled.cam_from_world), gt)
+    assert t < 0.02 and r < 0.44
+
+
+def test_the_photo_finish_pools_the_render_rounds_inliers(room_map, splat_map, tmp_path):
+    """photo_pool_render (the default): the refined pose's inlier 2D-3D matches against the renders join the
+    photos' in the finish's PnP (in the query's pixels as given)."""
+    model_dir, images = photo_model(splat_map, tmp_path)
+    image, gt = query(splat_map, 2.5)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
+    conf = {"preset": "pnp+photos", "photos": 2, "photo_retrieved": 0, "photo_features": PHOTO_FEATURES,
+            "photo_pool_render": False}
+    refined = Localizer(room_map, {**conf, "photos": 0}).localize(image, camera(), coarse=coarse).best
+    points2D, points3D = refined.inlier_matches
+    assert len(points2D) == len(points3D) == refined.num_inliers >= 20
+    pose = matrix_from_rigid(refined.refined)
+    projected = np.asarray(camera().img_from_cam(points3D @ pose[:3, :3].T + pose[:3, 3]))
+    assert np.linalg.norm(projected - points2D, axis=1).max() <= make_conf().pnp_max_error  # inliers of that pose
+
+    alone = Localizer(room_map, conf, source_model=model_dir, source_images=images).localize(
+        image, camera(), coarse=coarse)
+    pooled = Localizer(room_map, {**conf, "photo_pool_render": True}, source_model=model_dir,
+                       source_images=images).localize(image, camera(), coarse=coarse)
+    finish = pooled.best.photos
+    assert finish["accepted"] and finish["num_points"] == alone.best.photos["num_points"] + len(points2D)
     t, r = errors(matrix_from_rigid(pooled.cam_from_world), gt)
     assert t < 0.02 and r < 0.44

@@ -88,6 +88,14 @@ class Frame:
             self._features[key] = extract(self.image, conf)
         return self._features[key]
 
+    def raw_pixels(self, points: np.ndarray) -> np.ndarray:
+        """Pixels [M, 2] of this frame moved into those of the query as given (``raw``), through the cameras."""
+        if self.raw is self:
+            return np.asarray(points, dtype=np.float64)
+        rays = self.camera.cam_from_img(np.asarray(points, dtype=np.float64))
+        return self.raw.camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], axis=1),
+                                            check_cheirality=False)
+
     def scaled(self, max_side: int) -> Frame:
         """This frame with its longer side at most ``max_side`` (cached; itself when already small enough)."""
         width, height = scaled_size(*self.size, max_side)

@@ -232,6 +232,9 @@ class Localizer:
             candidate.timings.update(result.timings)
             if not result.success:
                 return
+            if result.matches is not None:
+                inliers = result.inlier_mask
+                candidate.inlier_matches = (result.matches.points2D[inliers], result.matches.points3D[inliers])
             pose = result.cam_from_world
             if conf.pnp_icomma_steps:
                 polish = refine_icomma(self.map, frame, pose, conf, levels=conf.icomma.levels[-1:],
@@ -254,7 +257,8 @@ class Localizer:
                coarse_poses: Sequence[np.ndarray] = (), structure: StructurePose | None = None) -> bool:
         """The photo finish (:mod:`.photos`) of a candidate from its refined pose, or from its coarse pose when
         ``refined`` is False, with the photos nearest to it and to ``coarse_poses`` [4, 4] (all candidates'), and
-        ``structure``'s 2D-3D matches pooled with the photos'; sets ``photos`` (its log) and, when the new pose is
+        ``structure``'s 2D-3D matches pooled with the photos' (and, with ``conf.photo_pool_render``, the refinement's
+        inliers); sets ``photos`` (its log) and, when the new pose is
         accepted, ``refined``, ``num_inliers`` and ``inlier_mask``, in place. Returns whether it was accepted."""
         photos = self.reference_photos
         if isinstance(photos, str):
@@ -262,11 +266,15 @@ class Localizer:
             return False
         conf = self.conf
         pose = matrix_from_rigid(candidate.refined if refined else candidate.cam_from_world)
+        extra = [] if structure is None else [(structure.points2D, structure.points3D)]
+        if conf.photo_pool_render and refined and candidate.inlier_matches is not None:
+            points2D, points3D = candidate.inlier_matches
+            extra.append((frame.raw_pixels(points2D), points3D))
         try:
             result = finish_with_photos(photos, frame, pose, conf, conf.min_inliers if refined else
                                         conf.photo_fallback_inliers, conf.photo_max_change if refined else None,
-                                        coarse_poses, None if structure is None else
-                                        (structure.points2D, structure.points3D))
+                                        coarse_poses, (np.concatenate([e[0] for e in extra]),
+                                                       np.concatenate([e[1] for e in extra])) if extra else None)
         except InputError as e:  # an unreadable photo: the pose stays as it is
             candidate.photos = {"accepted": False, "reason": str(e)}
             return False

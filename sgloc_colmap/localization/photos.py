@@ -383,9 +383,7 @@ def query_features_for_photos(frame: Frame, conf: LocalizerConf) -> Features:
     if conf.photo_query_features == "full" or frame.raw is frame:
         return frame.raw.features(conf.finish_features)
     working = frame.features(conf.feature_conf)
-    rays = frame.camera.cam_from_img(working.keypoints.astype(np.float64))
-    keypoints = frame.raw.camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], axis=1),
-                                              check_cheirality=False)
+    keypoints = frame.raw_pixels(working.keypoints)
     return Features(keypoints.astype(np.float32), working.scores, working.descriptors, frame.raw.size,
                     working.scales, working.oris, working.extractor)
 

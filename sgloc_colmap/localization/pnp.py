@@ -48,13 +48,14 @@ class Correspondences:
 @dataclass
 class PnPResult:
     """The refined pose ``cam_from_world`` [4, 4] and the inliers of its last PnP (``inlier_mask`` [M] over that
-    PnP's 2D-3D matches: the last round's, or the pooled rounds'); ``match_inliers`` / ``num_matches`` are those of
-    the matcher round, which rank candidates; rounds run; why it failed (``reason``; None on success); seconds per
-    step."""
+    PnP's 2D-3D matches ``matches``: the last round's, or the pooled rounds'); ``match_inliers`` / ``num_matches``
+    are those of the matcher round, which rank candidates; rounds run; why it failed (``reason``; None on success);
+    seconds per step."""
 
     cam_from_world: np.ndarray
     num_inliers: int = 0
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    matches: Correspondences | None = None
     match_inliers: int = 0
     num_matches: int = 0
     iterations: int = 0
@@ -248,7 +249,7 @@ def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, co
         new = matrix_from_rigid(ret["cam_from_world"])
         change = pose_change(pose, new, corr.depth_scale)
         result.cam_from_world, result.num_inliers, result.iterations = new, num_inliers, iteration
-        result.inlier_mask = np.asarray(ret["inlier_mask"], dtype=bool)
+        result.inlier_mask, result.matches = np.asarray(ret["inlier_mask"], dtype=bool), corr
         pose = new
         if result.success and change < conf.pnp_converged:
             break
@@ -262,9 +263,10 @@ def _pool(result: PnPResult, rounds: list[Correspondences], frame: Frame, conf: 
     """``result``'s pose, inliers and mask from the PnP of ``rounds``' 2D-3D matches together (kept as they
     are when that PnP finds no pose with ``conf.min_inliers`` inliers)."""
     start = time.perf_counter()
-    ret = estimate_pose(np.concatenate([c.points2D for c in rounds]), np.concatenate([c.points3D for c in rounds]),
-                        frame.camera, conf.pnp_max_error)
+    pooled = Correspondences(np.concatenate([c.points2D for c in rounds]), np.concatenate([c.points3D for c in rounds]),
+                             sum(c.num_matches for c in rounds), rounds[-1].depth_scale)
+    ret = estimate_pose(pooled.points2D, pooled.points3D, frame.camera, conf.pnp_max_error)
     tick(result.timings, "pnp", start)
     if ret is not None and ret["num_inliers"] >= conf.min_inliers:
         result.cam_from_world, result.num_inliers = matrix_from_rigid(ret["cam_from_world"]), int(ret["num_inliers"])
-        result.inlier_mask = np.asarray(ret["inlier_mask"], dtype=bool)
+        result.inlier_mask, result.matches = np.asarray(ret["inlier_mask"], dtype=bool), pooled
