@@ -257,9 +257,9 @@ class Localizer:
                coarse_poses: Sequence[np.ndarray] = (), structure: StructurePose | None = None) -> bool:
         """The photo finish (:mod:`.photos`) of a candidate from its refined pose, or from its coarse pose when
         ``refined`` is False, with the photos nearest to it and to ``coarse_poses`` [4, 4] (all candidates'), and
-        ``structure``'s 2D-3D matches pooled with the photos' (and, with ``conf.photo_pool_render``, the refinement's
-        inliers); sets ``photos`` (its log) and, when the new pose is
-        accepted, ``refined``, ``num_inliers`` and ``inlier_mask``, in place. Returns whether it was accepted."""
+        ``structure``'s 2D-3D matches and, with ``conf.photo_pool_render``, the refinement's inliers pooled with the
+        photos'; sets ``photos`` (its log) and, when the new pose is accepted, ``refined``, ``num_inliers`` and
+        ``inlier_mask``, in place. Returns whether it was accepted."""
         photos = self.reference_photos
         if isinstance(photos, str):
             candidate.photos = {"accepted": False, "reason": photos}
