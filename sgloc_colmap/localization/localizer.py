@@ -273,8 +273,8 @@ class Localizer:
         try:
             result = finish_with_photos(photos, frame, pose, conf, conf.min_inliers if refined else
                                         conf.photo_fallback_inliers, conf.photo_max_change if refined else None,
-                                        coarse_poses, (np.concatenate([e[0] for e in extra]),
-                                                       np.concatenate([e[1] for e in extra])) if extra else None)
+                                        coarse_poses, tuple(np.concatenate(part) for part in zip(*extra)) if extra
+                                        else None)
         except InputError as e:  # an unreadable photo: the pose stays as it is
             candidate.photos = {"accepted": False, "reason": str(e)}
             return False
