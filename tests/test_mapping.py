@@ -18,6 +18,7 @@ from sgloc_colmap.mapping.identity import IdentityClassifier, identity_loss, knn
 from sgloc_colmap.mapping.instances import assign_instances, class_to_instance, clean_instances, instance_table
 from sgloc_colmap.mapping.losses import _blur_conv, _blur_opencv, photometric_loss, psnr, sparse_depth_loss, ssim
 from sgloc_colmap.mapping.ply import field_names, params_from_fields, read_ply, write_ply
+from sgloc_colmap.mapping.rendering import render
 
 INRIA_DEGREE3 = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
                  + [f"f_rest_{i}" for i in range(45)] + ["opacity", "scale_0", "scale_1", "scale_2"]
@@ -169,6 +170,34 @@ def test_densify_respects_the_budget_and_prunes_large():
     n = len(model)
     density.step(model, conf, prune_large=True, generator=torch.Generator().manual_seed(0), densify=False)
     assert len(model) == n - 1
+
+
+def test_densify_statistics_from_absolute_gradients():
+    """absgrad (AbsGS): the statistics sum each pixel's |gradient|, at least the signed sum's norm per Gaussian,
+    and more where a Gaussian's pixels pull it apart; a render without absgrad cannot give them."""
+    g = torch.Generator().manual_seed(0)
+    n = 40
+    params = random_params(n, degree=0, seed=1)
+    params["means"] = torch.cat([torch.rand(n, 2, generator=g) * 2 - 1, torch.rand(n, 1, generator=g) * 2 + 3], 1)
+    params["scales"] = torch.full((n, 3), math.log(0.08))
+    model = GaussianModel(params, make_conf("cpu"), extent=1.0)
+    K = torch.tensor([[40.0, 0, 24], [0, 40.0, 16], [0, 0, 1]])
+    target = torch.rand(32, 48, 3, generator=g)
+    stats = {}
+    for absgrad in (False, True):
+        out = render(model.splats(with_identity=False), torch.eye(4), K, 48, 32, 0, backend="cpu", absgrad=absgrad)
+        out["meta"]["means2d"].retain_grad()
+        (out["rgb"] - target).abs().mean().backward()
+        density = DensityControl(n)
+        density.accumulate(out["meta"], out["ids"], absgrad=absgrad)
+        stats[absgrad] = density.grad_sum
+        if not absgrad:
+            with pytest.raises(RuntimeError, match="absgrad=True"):
+                density.accumulate(out["meta"], out["ids"], absgrad=True)
+    seen = stats[False] > 0
+    assert seen.sum() > n // 2
+    assert (stats[True][seen] >= stats[False][seen] * (1 - 1e-5)).all()
+    assert (stats[True][seen] > stats[False][seen] * 1.01).any()
 
 
 def test_opacity_reset_caps_opacities_and_zeroes_moments():

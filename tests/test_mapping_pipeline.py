@@ -222,6 +222,22 @@ def test_antialiased_map_keeps_its_filters(mapping_project, gt_masks, tmp_path):
     assert float(expected.max()) < 0.2 ** 0.5 * 10 / float(view.K()[0, 0])  # < 10 pixels at 1 m
 
 
+def test_absgrad_densifies_on_the_absolute_gradients(mapping_project, tmp_path):
+    """conf.absgrad: the trainer renders with absgrad and accumulates the absolute screen-space gradients, at
+    least the signed ones per Gaussian, from the same start (same seed, same first view)."""
+    rec = pycolmap.Reconstruction(mapping_project["colmap"])
+    stats = {}
+    for absgrad in (False, True):
+        conf = make_conf("cpu", **{**FAST, "identity": False}, absgrad=absgrad)
+        views = load_views(rec, mapping_project["images"], select_images(rec), None, conf.holdout_every)
+        trainer = Trainer(conf, views, rec, tmp_path / str(absgrad), {})
+        trainer.step(0)
+        stats[absgrad] = trainer.density.grad_sum.clone()
+    seen = stats[False] > 0
+    assert seen.any() and (stats[True][seen] >= stats[False][seen] * (1 - 1e-5)).all()
+    assert float(stats[True].sum()) > 1.05 * float(stats[False].sum())
+
+
 def test_splatmap_rejects_other_format_versions(built_map, tmp_path):
     out, _ = built_map
     copy = tmp_path / "old_map"

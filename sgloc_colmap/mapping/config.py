@@ -63,6 +63,9 @@ class MappingConf:
     densify_until_fraction: float = 15_000 / 30_000
     densify_every_iterations: int = 100
     densify_grad_threshold: float = 2e-4
+    # AbsGS (gsplat's absgrad): densify on the sum of each pixel's absolute screen-space gradient, which texture
+    # cannot cancel as it cancels the signed sum; its threshold is ~4x the signed one's (gsplat: 0.0008)
+    absgrad: bool = False
     percent_dense: float = 0.01  # clone below, split above this fraction of the scene extent
     opacity_reset_every_fraction: float = 3000 / 30_000
     min_opacity: float = 0.005

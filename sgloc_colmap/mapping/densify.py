@@ -36,9 +36,10 @@ class DensityControl:
         self.count = torch.zeros(num, device=device)
         self.max_radii = torch.zeros(num, device=device)
 
-    def accumulate(self, meta: dict, ids: Tensor) -> None:
-        """Add one view's screen-space gradients (call after backward, with the rendered ``ids`` [M])."""
-        grads = screen_space_grads(meta).norm(dim=-1)[0]
+    def accumulate(self, meta: dict, ids: Tensor, absgrad: bool = False) -> None:
+        """Add one view's screen-space gradients (call after backward, with the rendered ``ids`` [M]; ``absgrad``:
+        the absolute ones, from a render made with ``absgrad=True``)."""
+        grads = screen_space_grads(meta, absgrad).norm(dim=-1)[0]
         radii = meta["radii"][0].float()
         visible = radii > 0
         rows = ids[visible]

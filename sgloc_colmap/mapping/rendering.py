@@ -61,6 +61,7 @@ def render(
     ids: Tensor | None = None,
     rasterize_mode: str = "classic",
     near_fraction: float = 0.0,
+    absgrad: bool = False,
 ) -> dict[str, Any]:
     """Render one view.
 
@@ -82,6 +83,7 @@ def render(
             those in view (0: none; ignored with ``ids``). A map has Gaussians in the free space between the
             paths of its training views that none of them saw from close by; a camera off those paths (a query's)
             can sit right behind one, and it covers the render.
+        absgrad: also accumulate the absolute screen-space gradients (``meta["means2d"].absgrad``, AbsGS).
 
     Returns:
         dict with "rgb" [H, W, 3] (not clamped), "depth" [H, W] (expected depth, 0 where nothing was hit),
@@ -103,6 +105,7 @@ def render(
     colors, alphas, meta = rasterize(
         splats.means, splats.quats, splats.scales, splats.opacities, feats, viewmats, K[None].to(splats.means),
         width, height, backgrounds=backgrounds, render_mode="RGB+ED", backend=backend, rasterize_mode=rasterize_mode,
+        absgrad=absgrad,
     )
     out = colors[0]
     depth = out[..., -1]

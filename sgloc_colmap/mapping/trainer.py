@@ -172,6 +172,7 @@ class Trainer:
         view = self.view_at(it)
         self.model.update_lr(it)
         with_identity = self.classifier is not None
+        densifying = i < c.at(c.densify_until_fraction)  # as 3DGS: nothing at densify_until_fraction itself
         background = torch.rand(3, generator=gen).to(self.device) if c.random_background else None
         viewmat, K = view.viewmat(), view.K()
         target = view.rgb().to(self.device)
@@ -180,7 +181,7 @@ class Trainer:
         splats = self.model.splats(with_identity, ids)
         clock.lap("cull")
         out = render(splats, viewmat, K, view.width, view.height, self.sh_degree_at(it), background,
-                     with_identity, c.backend, ids, self.rasterize_mode)
+                     with_identity, c.backend, ids, self.rasterize_mode, absgrad=c.absgrad and densifying)
         out["meta"]["means2d"].retain_grad()
         clock.lap("render forward")
         rendered = {k: out[k] for k in ("rgb", "depth", "alpha", "identity") if out[k] is not None}
@@ -225,9 +226,8 @@ class Trainer:
             self.classifier_optimizer.step()
             self.classifier_optimizer.zero_grad(set_to_none=True)
         clock.lap("optimizer")
-        densifying = i < c.at(c.densify_until_fraction)  # as 3DGS: nothing at densify_until_fraction itself
         if densifying:  # the screen-space gradients (means2d is no parameter: the optimizer left it alone)
-            self.density.accumulate(out["meta"], out["ids"])
+            self.density.accumulate(out["meta"], out["ids"], c.absgrad)
         reset_every = c.every(c.opacity_reset_every_fraction)
         if densifying and i > c.at(c.densify_from_fraction) and i % c.densify_every_iterations == 0:
             stats = self.density.step(self.model, c, prune_large=i > reset_every, generator=gen)
