@@ -117,6 +117,7 @@ def test_pnp_pools_the_last_refining_rounds(splat_map, monkeypatch):
         assert result.num_inliers == expected["num_inliers"] == result.inlier_mask.sum()
         assert len(result.inlier_mask) == sum(len(c.points2D) for c in used)
         np.testing.assert_array_equal(result.matches.points2D, np.concatenate([c.points2D for c in used]))
+        np.testing.assert_array_equal(result.matches.points2D[result.last_round], rounds[-1].points2D)
         t, r = errors(result.cam_from_world, gt)
         assert t < 0.01 and r < 0.3, (iterations, pool, t, r)
 
@@ -652,9 +653,9 @@ def test_a_structure_pose_stands_where_the_map_agrees_and_joins_the_photo_finish
     assert t < 0.02 and r < 0.44
 
 
-def test_the_photo_finish_pools_the_render_rounds_inliers(room_map, splat_map, tmp_path):
-    """photo_pool_render (the default): the refined pose's inlier 2D-3D matches against the renders join the
-    photos' in the finish's PnP (in the query's pixels as given)."""
+def test_the_photo_finish_pools_the_last_render_rounds_inliers(room_map, splat_map, tmp_path):
+    """photo_pool_render (the default): the refined pose's inlier 2D-3D matches against the last render round join
+    the photos' in the finish's PnP (in the query's pixels as given); the pooled rounds' PnP counts both rounds'."""
     model_dir, images = photo_model(splat_map, tmp_path)
     image, gt = query(splat_map, 2.5)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
@@ -662,7 +663,7 @@ def test_the_photo_finish_pools_the_render_rounds_inliers(room_map, splat_map, t
             "photo_pool_render": False}
     refined = Localizer(room_map, {**conf, "photos": 0}).localize(image, camera(), coarse=coarse).best
     points2D, points3D = refined.inlier_matches
-    assert len(points2D) == len(points3D) == refined.num_inliers >= 20
+    assert 20 <= len(points2D) == len(points3D) < refined.num_inliers
     pose = matrix_from_rigid(refined.refined)
     projected = np.asarray(camera().img_from_cam(points3D @ pose[:3, :3].T + pose[:3, 3]))
     assert np.linalg.norm(projected - points2D, axis=1).max() <= make_conf().pnp_max_error  # inliers of that pose

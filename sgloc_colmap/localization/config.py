@@ -123,10 +123,12 @@ class LocalizerConf:
     photo_query_features: str = "full"  # "full": extracted from the query as given; "working": the render rounds'
     # (working resolution) moved into its pixels, no second extraction: faster, less accurate on queries larger
     # than the working resolution
-    # the refined pose's inlier 2D-3D matches against the renders join the photos' in the finish's PnP: where the
-    # photos' structure is thin (past the mapped path) the render's matches hold the pose, where it is dense the
-    # photos' outnumber them (`pnp+photos`, two builds of the localization benchmark's maps: castle 4.92 / 7.52 ->
-    # 2.51 / 2.94 cm, RedKitchen 0.34 / 0.30 -> 0.31 / 0.31, herzjesu 0.64 / 0.64 -> 0.64 / 0.65; docs/benchmarks.md)
+    # the refined pose's inlier 2D-3D matches against its last render round join the photos' in the finish's PnP:
+    # where the photos' structure is thin (past the mapped path) the render's matches hold the pose, where it is
+    # dense the photos' outnumber them (`pnp+photos`, two builds of the localization benchmark's maps: castle
+    # 4.92 / 7.52 -> 2.88 / 3.20 cm, RedKitchen 0.34 / 0.30 -> 0.30 / 0.31, herzjesu 0.64 / 0.64 -> 0.64 / 0.66).
+    # Only the last round's: the pooled rounds track mostly the same corners, and both rounds' matches would
+    # count each one twice against the photos' (RedKitchen 0.31 / 0.31, castle 2.51 / 2.94; docs/benchmarks.md)
     photo_pool_render: bool = True
     photo_fallbacks: int = 2  # when no candidate could be refined, try the photos of this many coarse ones ...
     photo_fallback_inliers: int = 50  # ... and accept a pose with this many inliers (no refined pose bounds it)

@@ -232,9 +232,11 @@ class Localizer:
             candidate.timings.update(result.timings)
             if not result.success:
                 return
-            if result.matches is not None:
-                inliers = result.inlier_mask
-                candidate.inlier_matches = (result.matches.points2D[inliers], result.matches.points3D[inliers])
+            if result.matches is not None:  # the last round's: the pooled rounds track mostly the same corners
+                rows = result.last_round
+                inliers = result.inlier_mask[rows]
+                candidate.inlier_matches = (result.matches.points2D[rows][inliers],
+                                            result.matches.points3D[rows][inliers])
             pose = result.cam_from_world
             if conf.pnp_icomma_steps:
                 polish = refine_icomma(self.map, frame, pose, conf, levels=conf.icomma.levels[-1:],
@@ -257,9 +259,9 @@ class Localizer:
                coarse_poses: Sequence[np.ndarray] = (), structure: StructurePose | None = None) -> bool:
         """The photo finish (:mod:`.photos`) of a candidate from its refined pose, or from its coarse pose when
         ``refined`` is False, with the photos nearest to it and to ``coarse_poses`` [4, 4] (all candidates'), and
-        ``structure``'s 2D-3D matches and, with ``conf.photo_pool_render``, the refinement's inliers pooled with the
-        photos'; sets ``photos`` (its log) and, when the new pose is accepted, ``refined``, ``num_inliers`` and
-        ``inlier_mask``, in place. Returns whether it was accepted."""
+        ``structure``'s 2D-3D matches and, with ``conf.photo_pool_render``, the refinement's last round's inliers
+        pooled with the photos'; sets ``photos`` (its log) and, when the new pose is accepted, ``refined``,
+        ``num_inliers`` and ``inlier_mask``, in place. Returns whether it was accepted."""
         photos = self.reference_photos
         if isinstance(photos, str):
             candidate.photos = {"accepted": False, "reason": photos}

@@ -48,14 +48,15 @@ class Correspondences:
 @dataclass
 class PnPResult:
     """The refined pose ``cam_from_world`` [4, 4] and the inliers of its last PnP (``inlier_mask`` [M] over that
-    PnP's 2D-3D matches ``matches``: the last round's, or the pooled rounds'); ``match_inliers`` / ``num_matches``
-    are those of the matcher round, which rank candidates; rounds run; why it failed (``reason``; None on success);
-    seconds per step."""
+    PnP's 2D-3D matches ``matches``: the last round's, or the pooled rounds'; ``last_round``: the rows of
+    ``matches`` that the last round gave); ``match_inliers`` / ``num_matches`` are those of the matcher round,
+    which rank candidates; rounds run; why it failed (``reason``; None on success); seconds per step."""
 
     cam_from_world: np.ndarray
     num_inliers: int = 0
     inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     matches: Correspondences | None = None
+    last_round: slice = field(default_factory=lambda: slice(None))
     match_inliers: int = 0
     num_matches: int = 0
     iterations: int = 0
@@ -270,3 +271,4 @@ def _pool(result: PnPResult, rounds: list[Correspondences], frame: Frame, conf: 
     if ret is not None and ret["num_inliers"] >= conf.min_inliers:
         result.cam_from_world, result.num_inliers = matrix_from_rigid(ret["cam_from_world"]), int(ret["num_inliers"])
         result.inlier_mask, result.matches = np.asarray(ret["inlier_mask"], dtype=bool), pooled
+        result.last_round = slice(len(pooled.points2D) - len(rounds[-1].points2D), None)

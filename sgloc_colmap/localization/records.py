@@ -32,8 +32,8 @@ class PoseCandidate:
     refined: pycolmap.Rigid3d | None = None  # the refined pose; None: not refined (see reason)
     num_inliers: int = 0  # PnP inliers of the last round
     inlier_mask: np.ndarray = field(default_factory=_no_inliers)  # bool [M] over the last round's 2D-3D matches
-    # pnp: the inlier 2D-3D matches of the render-based refinement (working-frame pixels [K, 2], world points
-    # [K, 3]); they stay when the photo finish or a structure-based pose replaces ``refined``
+    # pnp: the inlier 2D-3D matches of the render-based refinement's last round (working-frame pixels [K, 2],
+    # world points [K, 3]); they stay when the photo finish or a structure-based pose replaces ``refined``
     inlier_matches: tuple[np.ndarray, np.ndarray] | None = None
     match_inliers: int = 0  # inliers of the matcher round, which rank candidates
     num_matches: int = 0  # matches of the matcher round
