@@ -4,25 +4,31 @@ features.
 
     sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|cpu-full|gpu] [--max-side PX]
               [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
-              [--submap-interval M] [--submap-side M] [--no-retrieval]
+              [--submap-interval M] [--submap-side M] [--no-retrieval | --train-retrieval]
 
 Each stage is its own module (``mapping``, ``submaps``, ``retrieval``) with its own ``main``; this one chains them
 in the order the data flows. With ``--resume``, stages whose output is already complete are skipped, so an
 interrupted run continues where it stopped, and a stage whose files are damaged (they do not match the digests in
-``map.json``) is made again. One build at a time writes a map directory (``MAP_DIR/.lock``).
+``map.json``) is made again. One build at a time writes a map directory (``MAP_DIR/.lock``). It ends with the seconds
+of each stage.
+
+A map of at most the localizer's default ``topk`` submaps trains no retrieval model: the localizer makes every
+submap a candidate there, so no ranking could change its poses (``--train-retrieval`` trains one anyway, for a
+smaller ``topk`` or ``sgloc pairs``).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import time
 from pathlib import Path
 from typing import Any
 
 from . import logger, mapping
 from .conf import add_conf_arguments, conf_from_args
 from .errors import InputError
-from .localization import Localizer
+from .localization import Localizer, LocalizerConf
 from .mapping.config import PRESETS
 from .mapping.pipeline import default_preset, lock_map_dir
 from .mapping.splat_map import MAP_JSON, REBUILD, map_problem, read_map_info
@@ -47,7 +53,7 @@ def main(
     overwrite: bool = False,
     submaps: dict[str, Any] | None = None,
     retrieval: dict[str, Any] | None = None,
-    train_retrieval_model: bool = True,
+    train_retrieval_model: bool | None = None,
     **mapping_overrides: Any,
 ) -> dict[str, Any]:
     """Build splats (:func:`sgloc_colmap.mapping.main`), submaps, the semantic retrieval model, the submaps'
@@ -57,10 +63,12 @@ def main(
     Args:
         colmap ... overwrite: as :func:`sgloc_colmap.mapping.main` (``mapping_overrides`` too).
         submaps: :class:`sgloc_colmap.submaps.SubmapConf` fields; retrieval: ``RetrievalConf`` fields.
-        train_retrieval_model: False stops after the submaps (retrieval then ranks by global features).
+        train_retrieval_model: False stops after the submaps (retrieval then ranks by global features); None
+            trains the model where the map has more submaps than the localizer's default ``topk``; True always.
     Returns:
         {"map": map.json contents, "num_submaps": int, "retrieval": retrieval.json contents or None,
-        "views", "photo_features": the records of what was precomputed for the localizer}.
+        "views", "photo_features": the records of what was precomputed for the localizer, "seconds": {stage: s},
+        this call's seconds of each stage (0 for a stage kept from before)}.
     Raises:
         InputError: bad input (configurations are checked before any stage runs).
     """
@@ -76,28 +84,46 @@ def main(
         if damaged:
             logger.warning(f"{damaged.removesuffix(f': {REBUILD}')}: writing the map again from its checkpoint")
         mapped = resume and (out / MAP_JSON).is_file() and not damaged
+        seconds, clock = {}, time.perf_counter()
+
+        def lap(stage: str) -> None:
+            nonlocal clock
+            seconds[stage], clock = round(time.perf_counter() - clock, 2), time.perf_counter()
+
         if mapped:
             logger.info(f"{out / MAP_JSON} exists: mapping done, resuming after it")
             info = read_map_info(out)
         else:
             info = mapping.main(colmap, images, out, preset, max_side, iterations, every, image_list, seed, resume,
                                 overwrite, **mapping_overrides)
+        lap("splats")
         held.enter_context(lock_map_dir(out))
         # Later stages are kept only on splats this call did not (re)build: new splats need new submaps and model.
         keep_submaps = mapped and intact(out, SUBMAPS_DIR, SUBMAPS_JSON)
         num_submaps = len(load_submaps(out) if keep_submaps else build_submaps(out, submap_conf))
+        lap("submaps")
         retrieval_info = None
-        if train_retrieval_model:
+        topk = LocalizerConf().topk
+        if train_retrieval_model is None and num_submaps <= topk:
+            logger.info(f"{num_submaps} submaps, at most the localizer's topk ({topk}): every one is a candidate, "
+                        "no retrieval model to train (--train-retrieval trains one)")
+        elif train_retrieval_model is not False:
             if keep_submaps and intact(out, RETRIEVAL_DIR, RETRIEVAL_INFO):
                 logger.info("the retrieval model exists: nothing left to do")
             else:
                 retrieval_info = train_retrieval(out, retrieval_conf, images)
+        lap("retrieval model")
         # what the localizer would otherwise make at its first queries: the submaps' renders for the mapping
         # cameras, the mapping photos' features (those already on disk are kept)
         localizer = Localizer(out)
-        views, photo_features = localizer.precompute_views(), localizer.precompute_photo_features()
+        views = localizer.precompute_views()
+        lap("submap renders")
+        photo_features = localizer.precompute_photo_features()
+        lap("photo finish reference")
+    logger.info("sgloc map, seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items())
+                + f"; total {sum(seconds.values()):.0f}")
     return {"map": info, "num_submaps": num_submaps, "retrieval": retrieval_info, "views": views,
-            "photo_features": photo_features}
+            "photo_features": photo_features, "seconds": seconds}
 
 
 def intact(out: Path, stage: str, last: str) -> bool:
@@ -121,9 +147,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="metres between sampled submap poses (default: camera extent / 8)")
     parser.add_argument("--submap-side", type=float, default=None,
                         help="submap region cube side in metres (default: 3 x interval)")
-    parser.add_argument("--no-retrieval", action="store_true",
-                        help="stop after the submaps (no semantic retrieval model: retrieval ranks by global "
-                        "features)")
+    training = parser.add_mutually_exclusive_group()
+    training.add_argument("--no-retrieval", action="store_true",
+                          help="stop after the submaps (no semantic retrieval model: retrieval ranks by global "
+                          "features)")
+    training.add_argument("--train-retrieval", action="store_true",
+                          help="train the retrieval model also on a map of at most the localizer's default topk "
+                          "submaps (where the localizer takes every submap)")
 
 
 def run_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -136,7 +166,7 @@ def run_from_args(args: argparse.Namespace) -> dict[str, Any]:
     retrieval = conf.pop("retrieval", None)
     return main(args.colmap, args.images, args.out, conf, args.max_side, args.iterations, args.every,
                 args.image_list, args.seed, args.resume, args.overwrite, submaps=submaps, retrieval=retrieval,
-                train_retrieval_model=not args.no_retrieval)
+                train_retrieval_model=False if args.no_retrieval else True if args.train_retrieval else None)
 
 
 if __name__ == "__main__":

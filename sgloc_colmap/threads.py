@@ -81,3 +81,13 @@ class FreeCores:
         # other work on cores outside this process's affinity does not take any of its cores
         taken = max(0.0, others - (total - usable_cores()))
         return max(1, usable_cores() - math.floor(taken + 0.5))
+
+
+def resolve_threads(threads: int | str | None, sample_seconds: float = 0.25) -> int | None:
+    """A thread count for one long block of work: ``threads`` as given, or for "auto" the cores that other processes
+    leave free over the next ``sample_seconds``."""
+    if threads != "auto":
+        return threads
+    free = FreeCores()
+    time.sleep(sample_seconds)
+    return free()

@@ -14,8 +14,9 @@ import sgloc_colmap.mapping.trainer as trainer_module
 from data_tools import triangulation
 from sgloc_colmap.cli import main as cli_main
 from sgloc_colmap.errors import InputError
-from sgloc_colmap.io import load_reconstruction
+from sgloc_colmap.io import load_image, load_reconstruction
 from sgloc_colmap.localization import Localizer
+from sgloc_colmap.localization.localizer import EVERY_SUBMAP
 from sgloc_colmap.mapping import FORMAT_VERSION
 from sgloc_colmap.retrieval import SemanticRetriever
 from sgloc_colmap.submaps import load_submaps
@@ -31,7 +32,8 @@ def built(mapping_project: dict, tmp_path_factory: pytest.TempPathFactory) -> tu
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(trainer_module, "build_instance_masks", gt_mask_builder(mapping_project["gt"]))
         result = build_map.main(mapping_project["colmap"], mapping_project["images"], out, preset="cpu", seed=1,
-                                submaps={"interval": 0.5}, retrieval=SMALL_RETRIEVAL, **FAST)
+                                submaps={"interval": 0.5}, retrieval=SMALL_RETRIEVAL, train_retrieval_model=True,
+                                **FAST)
     return out, result
 
 
@@ -43,6 +45,9 @@ def test_map_has_all_stages(built: tuple[Path, dict]) -> None:
     assert len(submaps) == result["num_submaps"] >= 2
     assert result["map"]["training"]["iterations"] == FAST["iterations"]
     assert result["retrieval"]["num_submaps"] == len(submaps)
+    assert list(result["seconds"]) == ["splats", "submaps", "retrieval model", "submap renders",
+                                       "photo finish reference"]
+    assert result["seconds"]["splats"] >= result["map"]["training"]["train_seconds"] > 0
     retriever = SemanticRetriever.load(out)
     assert retriever.unavailable is None  # the model fits these submaps
     # the submaps' renders for the mapping camera: a query taken with it finds its filter and first pnp round ready
@@ -105,5 +110,30 @@ def test_a_damaged_stage_file_is_named_and_resume_remakes_it(built: tuple[Path, 
     if name != "retrieval/model.pt":
         return
     result = build_map.main(mapping_project["colmap"], mapping_project["images"], out, resume=True,
-                            retrieval=SMALL_RETRIEVAL)
+                            retrieval=SMALL_RETRIEVAL, train_retrieval_model=True)
     assert result["retrieval"] is not None and SemanticRetriever.load(out).unavailable is None
+
+
+def test_a_map_of_at_most_topk_submaps_trains_no_model_and_localizes_from_every_submap(
+        built: tuple[Path, dict], mapping_project: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "map"
+    shutil.copytree(built[0], out)
+    shutil.rmtree(out / "retrieval")
+    monkeypatch.setattr(build_map, "train_retrieval", lambda *a, **k: pytest.fail("trained a model"))
+    result = build_map.main(mapping_project["colmap"], mapping_project["images"], out, resume=True)
+    assert result["retrieval"] is None and not (out / "retrieval").exists()
+    localizer = Localizer(out)
+    assert localizer.takes_every_submap and len(localizer.submaps) == result["num_submaps"] <= localizer.conf.topk
+    name = built[1]["map"]["images"]["train"][0]
+    image = load_reconstruction(mapping_project["colmap"]).find_image_with_name(name)
+    pixels, camera = load_image(Path(mapping_project["images"]) / name, image.camera)
+    out_pose = localizer.localize(pixels, camera)
+    assert localizer._retriever is None  # nothing ranked: no retrieval model loaded, no query described
+    assert out_pose.retrieval["method"] == EVERY_SUBMAP
+    assert len(out_pose.candidates) == len(localizer.submaps)
+    assert {c.submap_id for c in out_pose.candidates} == {s.id for s in localizer.submaps}
+    psnrs = [c.psnr for c in out_pose.candidates]
+    assert psnrs == sorted(psnrs, reverse=True)  # unranked: the filter's order is theirs
+    # a smaller topk than the submaps ranks them again (global features, as there is no model)
+    ranked = Localizer(out, {"topk": 1}).localize(pixels, camera)
+    assert ranked.retrieval["method"] == "global" and len(ranked.candidates) == 1

@@ -176,7 +176,9 @@ class LocalizerConf(RenamedFields):
     """Everything the :class:`.Localizer` does; pixels are of the working resolution unless said otherwise."""
 
     refine: str = doc_field("pnp", "pnp | icomma | none (none: the coarse pose of the best filtered candidate).")
-    topk: int = doc_field(10, "coarse candidates (semantic retrieval's top k, or the first k of a pairs file).")
+    topk: int = doc_field(10, "coarse candidates (semantic retrieval's top k, or the first k of a pairs file); a "
+                          "map of at most this many submaps makes every one a candidate, unranked, when the filter "
+                          "is on (it orders them), and its build trains no retrieval model.")
     retrieval_method: str = doc_field("semantic", "SemanticRetriever method (semantic | global).")
     features: str | dict = doc_field("sift", "sgloc_colmap.features preset or conf of the query <-> render "
                                      "matching.")

@@ -1,6 +1,7 @@
 """The :class:`Localizer`: a query image and its intrinsics in, a 6-DoF pose out.
 
-Stages: coarse candidates (semantic retrieval of submaps, or poses given by the caller) -> candidate filter
+Stages: coarse candidates (semantic retrieval of submaps, every submap where there are at most ``topk`` of them, or
+poses given by the caller) -> candidate filter
 (renders at low resolution compared by PSNR, :mod:`.filtering`) -> refinement of the best kept candidates
 (``pnp`` / ``icomma`` / ``none``) -> choice of the refined pose whose render agrees best with the query (PnP
 inliers for ``pnp``, then PSNR; PSNR for ``icomma`` and ``none``) -> with ``conf.photos``, the photo finish of the
@@ -25,6 +26,7 @@ from ..errors import InputError
 from ..features import resolve_conf, reuse_dense_passes
 from ..io import as_rigid, atomic_write, matrix_from_rigid, rigid_from_matrix, scaled_size
 from ..mapping import SplatMap
+from ..submaps import Submap, load_submaps
 from ..threads import FreeCores, limit_threads
 from .config import LocalizerConf, make_conf
 from .filtering import candidate_psnrs, keep_mask
@@ -41,6 +43,9 @@ from .views import PRECOMPUTED, ViewCache
 
 PHOTOS_CACHE = Path("cache") / "photo_features"
 PHOTO_REFERENCE = Path("cache") / "photo_reference"
+
+# the coarse stage's method when every submap is a candidate (no ranking could change which are refined)
+EVERY_SUBMAP = "every submap"
 
 Coarse = Any  # a coarse pose: pycolmap.Rigid3d, [4, 4] array, {"cam_from_world", ...} or a retrieval.Candidate
 
@@ -198,7 +203,23 @@ class Localizer:
         atomic_write(path, json.dumps(record, indent=1))
         return record
 
+    @functools.cached_property
+    def submaps(self) -> list[Submap]:
+        """The map's submaps (InputError when it has none)."""
+        return load_submaps(self.map_dir)
+
+    @property
+    def takes_every_submap(self) -> bool:
+        """Whether every submap is a candidate: a map of at most ``topk`` submaps whose candidates the PSNR filter
+        orders, where no ranking could change which are refined or in which order (retrieval is skipped)."""
+        return self.conf.filter.enabled and len(self.submaps) <= self.conf.topk
+
     # --- the stages -------------------------------------------------------------------------------------------
+    def every_submap(self) -> tuple[list[PoseCandidate], dict]:
+        """Every submap as a candidate, in id order (the filter orders them), and the coarse stage's record."""
+        candidates = [PoseCandidate(s.pose, EVERY_SUBMAP, submap_id=int(s.id)) for s in self.submaps]
+        return candidates, {"method": EVERY_SUBMAP, "reason": None, "timings": {}}
+
     def coarse_candidates(self, image: np.ndarray, camera: pycolmap.Camera) -> tuple[list[PoseCandidate], dict]:
         """The top-k submaps of semantic retrieval as candidates, and retrieval's method / reason."""
         retrieval = self.retriever.retrieve(image, camera, k=self.conf.topk, method=self.conf.retrieval_method)
@@ -348,17 +369,21 @@ class Localizer:
             image = np.asarray(image, dtype=np.float32) / 255.0
         frame = Frame.from_query(image, camera, self.max_side)
         timings: dict[str, float] = {}
-        if coarse is None:  # retrieval takes the pixels undistorted once, as the frame has them
+        if coarse is not None:
+            candidates = [PoseCandidate.from_coarse(c, "given") for c in coarse][: self.conf.topk]
+            retrieval = {"method": "given", "reason": None}
+        elif self.takes_every_submap:
+            candidates, retrieval = self.every_submap()
+        else:  # retrieval takes the pixels undistorted once, as the frame has them
             size = scaled_size(*frame.full.size, self.retriever.max_side)
             pinhole = frame if size == frame.size else frame.full
             candidates, retrieval = self.coarse_candidates(pinhole.image, pinhole.camera)
-        else:
-            candidates = [PoseCandidate.from_coarse(c, "given") for c in coarse][: self.conf.topk]
-            retrieval = {"method": "given", "reason": None}
         if not candidates:
             raise InputError("no coarse candidate pose (empty retrieval)")
         timings["retrieval"] = time.perf_counter() - start
         order = self.filter(frame, candidates)
+        if retrieval["method"] == EVERY_SUBMAP:  # unranked: the filter's order is their rank (the finish's too)
+            candidates, order = [candidates[i] for i in order], list(range(len(order)))
         timings["filter"] = time.perf_counter() - start - timings["retrieval"]
         chosen = self.refine_and_choose(frame, candidates, order)
         timings["refine"] = time.perf_counter() - start - timings["retrieval"] - timings["filter"]

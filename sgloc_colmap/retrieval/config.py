@@ -46,8 +46,10 @@ class RetrievalConf:
                                         "per-channel offsets of this standard deviation (the offsets half of it).")
     ignore_overlaps: bool = doc_field(True, "other submaps whose cube holds an image's pose are not its negatives.")
     seed: int = doc_field(0, "seed of the training's random choices.")
-    num_threads: int | None = doc_field(1, "torch threads while training (None: torch's default): this network's "
-                                        "small ops run faster on one thread than on several busy cores.")
+    num_threads: int | str | None = doc_field("auto", "torch threads while describing the views and training (auto: "
+                                              "the cores that other processes leave free when it starts, as this "
+                                              "network's small ops run slower on busy cores than on fewer idle "
+                                              "ones; None: torch's default).")
 
     def validate(self) -> None:
         """Raise InputError for values that cannot work."""
@@ -59,6 +61,9 @@ class RetrievalConf:
             raise InputError(f"dim ({self.dim}) must be a multiple of heads ({self.heads})")
         if not (self.tau > 0 and self.lr > 0 and 0 <= self.instance_dropout < 1):
             raise InputError("tau and lr must be > 0 and instance_dropout in [0, 1)")
+        threads = self.num_threads
+        if threads is not None and threads != "auto" and not (isinstance(threads, int) and threads >= 1):
+            raise InputError(f"num_threads must be an int >= 1, 'auto' or None, got {threads!r}")
         if self.segmenter is not None:
             check_nested("segmenter", resolve_segmenter_conf, self.segmenter)
         check_nested("encoder", resolve_encoder_conf, self.encoder)

@@ -34,7 +34,7 @@ from ..submaps import (
     read_submaps_info,
     viewing_direction,
 )
-from ..threads import limit_threads
+from ..threads import limit_threads, resolve_threads
 from .batching import ATTRIBUTES_3D, POINT_ATTRIBUTES, Augmentation, attributes_2d, batch_2d, batch_3d
 from .config import RetrievalConf, make_retrieval_conf
 from .encoders import InstanceEncoder, make_encoder, resolve_encoder_conf
@@ -183,7 +183,7 @@ def train_retrieval(map_dir: str | Path, conf: RetrievalConf | dict | None = Non
     submaps = load_submaps(map_dir)
     segmenter_full, encoder_full = segmenter_conf(conf, views.info), resolve_encoder_conf(conf.encoder)
     encoder = make_encoder(encoder_full)
-    with limit_threads(conf.num_threads):
+    with limit_threads(resolve_threads(conf.num_threads)):
         sets = describe_views(views, make_segmenter(segmenter_full), encoder, conf)
         described = time.perf_counter()
         heading_interval = read_submaps_info(map_dir).get("configuration", {}).get("heading_interval")
