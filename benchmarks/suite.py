@@ -323,8 +323,7 @@ class Suite:
     def run_mode(self, split: Split, project: colmap_project.Project, map_dir: Path, mode: str, out: Path, seed: int,
                  key: str) -> Row:
         build_cached = map_dir not in self.built and all(
-            (map_dir / done).is_file() for done in (steps.MAP_JSON, steps.SUBMAPS_DONE, steps.RETRIEVAL_DONE,
-                                                    steps.VIEWS_DONE))
+            (map_dir / done).is_file() for done in steps.MAP_BUILT)
         if not build_cached:
             self.built.add(map_dir)
         steps.build_map(project.mapping_model, split.images, map_dir, self.args.preset, self.args.iterations,

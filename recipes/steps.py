@@ -1,8 +1,8 @@
 """Pipeline steps shared by the recipes, each skipped when its output already exists (so a recipe resumes).
 
 Every step takes paths and returns the path of what it produced; the checks for "already done" look at the files
-each stage writes last (``map.json``, ``submaps/submaps.json``, ``retrieval/retrieval.json``,
-``cache/render_views/precomputed.json``, the results file
+each stage writes last (``map.json``, ``submaps/submaps.json``, ``retrieval/retrieval.json`` where the map trains
+one, ``cache/render_views/precomputed.json``, the results file
 with one line per query), so an interrupted step is redone, never mistaken for a finished one.
 """
 
@@ -27,6 +27,9 @@ SUBMAPS_DONE = Path("submaps") / "submaps.json"
 RETRIEVAL_DONE = Path("retrieval") / "retrieval.json"
 VIEWS_DONE = VIEWS_CACHE / PRECOMPUTED
 PHOTOS_DONE = PHOTOS_CACHE / PRECOMPUTED  # where the map has photos to finish with
+# what a complete map has written (the retrieval model, before the renders, only where it has more submaps than the
+# localizer's topk)
+MAP_BUILT = (MAP_JSON, SUBMAPS_DONE, VIEWS_DONE)
 REFINE_MODES = ("pnp", "icomma", "none")
 
 
@@ -51,7 +54,7 @@ def build_map(model_dir: Path, image_dir: Path, map_dir: Path, preset: str = "cp
               max_side: int | None = None, every: int | None = None, overrides: dict | None = None) -> Path:
     """``sgloc map`` (splats, submaps, retrieval model, submap renders) unless all exist; an interrupted run
     resumes from its checkpoint or after its last complete stage. ``overrides``: MappingConf fields."""
-    if all((map_dir / done).is_file() for done in (MAP_JSON, SUBMAPS_DONE, RETRIEVAL_DONE, VIEWS_DONE)):
+    if all((map_dir / done).is_file() for done in MAP_BUILT):
         logger.info(f"[skip] map exists: {map_dir}")
         return map_dir
     from sgloc_colmap import build_map as sgloc_map

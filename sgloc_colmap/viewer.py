@@ -50,6 +50,7 @@ from .io import (
     read_logs,
     scaled_size,
 )
+from .localization import LocalizerConf
 
 MAX_POINTS = 200_000  # COLMAP points sent to the browser (a random subset beyond)
 MAX_LISTED = 100  # query buttons in the panel (the worst ones); every query is still drawn
@@ -370,8 +371,9 @@ class Viewer:
                                           dimensions=(submap.side,) * 3, position=submap.center, wireframe=True)
             self.layer_toggle("submaps", "/submaps")
             self.notes.append(f"{len(submaps)} submaps")
-        if not (self.map.path / "retrieval" / "retrieval.json").is_file():
-            self.notes.append("no semantic retrieval model: run `sgloc map` (localize with --retrieval pairs)")
+            # a map of at most topk submaps needs none: the localizer takes every one
+            if len(submaps) > LocalizerConf().topk and not (self.map.path / "retrieval" / "retrieval.json").is_file():
+                self.notes.append("no semantic retrieval model: run `sgloc map` (localize with --retrieval pairs)")
 
     def add_queries(self) -> None:
         if not self.queries:

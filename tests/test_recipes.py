@@ -133,10 +133,9 @@ def test_build_map_resumes_and_skips_what_exists(tmp_path, monkeypatch):
     assert calls[-1] == (True, False)  # an interrupted map resumes from its checkpoint
     (map_dir / "map.json").write_text("{}")
     steps.build_map(tmp_path / "sfm", tmp_path / "images", map_dir)
-    assert calls[-1] == (True, False)  # splats done, submaps or retrieval missing: resume after the splats
-    for done in (steps.SUBMAPS_DONE, steps.RETRIEVAL_DONE):
-        (map_dir / done).parent.mkdir(parents=True, exist_ok=True)
-        (map_dir / done).write_text("{}")
+    assert calls[-1] == (True, False)  # splats done, submaps missing: resume after the splats
+    (map_dir / steps.SUBMAPS_DONE).parent.mkdir(parents=True, exist_ok=True)
+    (map_dir / steps.SUBMAPS_DONE).write_text("{}")
     steps.build_map(tmp_path / "sfm", tmp_path / "images", map_dir)
     assert len(calls) == 5 and calls[-1] == (True, False)  # the localizer's renders missing: resume for them
     (map_dir / steps.VIEWS_DONE).parent.mkdir(parents=True)

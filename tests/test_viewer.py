@@ -134,7 +134,7 @@ def test_degrades_on_a_bare_map(tmp_path, caplog):
         assert bare.scene.get_handle_by_name("/mapping/1") is not None
     finally:
         bare.stop()
-    for note in ("no COLMAP points", "no instances", "no submaps", "no semantic retrieval", "no results"):
+    for note in ("no COLMAP points", "no instances", "no submaps", "no results"):
         assert note in caplog.text, note
 
 

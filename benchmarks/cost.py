@@ -1,0 +1,195 @@
+"""What a map and a query cost, per stage, against real hloc, and how both scale with the number of mapping images.
+
+    python -m benchmarks.cost [--frames 20 40 80 160] [--queries 10] [--iterations N] [--source-features PRESET]
+        [--num-neighbors K] [--hloc [PATH]] [--plot PNG] [--work-dir DIR]
+
+RedKitchen's SfM pseudo ground truth (../shared/datasets/7scenes_redkitchen/sfm_pgt): for each N of ``--frames``,
+a map from N frames evenly spaced over frames 0-395, and the same ``--queries`` frames evenly spaced over 400-495
+queried against every one of them. Per N, in one run:
+
+- the known-pose triangulation of the N frames without the queries (``--source-features``; the map's seed, what a
+  COLMAP user's own model already holds), then ``sgloc map`` with the ``cpu`` preset, each of its stages timed
+  (splats, submaps, retrieval model, submap renders, photo-finish reference);
+- real hloc's reference of the same N frames (SIFT + NN-ratio, known-pose triangulation; ``--hloc``);
+- the queries with sgloc's ``pnp`` and ``pnp+photos`` presets (map and networks loaded once) and with real hloc,
+  exhaustive pairs (every query with every mapping image), each with its s/query and median error.
+
+Prints the build table (seconds per stage, sgloc's total over hloc's) and the query table (s/query against the
+number of references), and with ``--plot`` draws both. Everything is cached under ``--work-dir``; a stage's seconds
+are stored when it runs (``WORK/N/seconds.json``) and shown from there, marked ``(cached)``, when a rerun finds its
+output. Timings mean something only on an otherwise idle machine, as ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks import localize
+from recipes import colmap_project, hloc_reference, steps
+from sgloc_colmap import build_map, logger
+from sgloc_colmap.io import load_reconstruction, read_logs
+
+REDKITCHEN = localize.DATASETS_DIR / "7scenes_redkitchen"
+MODES = ("pnp", "pnp+photos")
+BUILD_STAGES = ("triangulation", "splats", "submaps", "retrieval model", "submap renders", "photo finish reference")
+
+
+def split(frames: int, queries: int) -> tuple[Path, list[str], list[str]]:
+    """(ground-truth model, query names, mapping names): ``frames`` frames evenly spaced over 0-395, ``queries``
+    over 400-495."""
+    model, _, query_names, mapping_names = localize.real_split("7scenes")
+    pick = lambda names, n: [names[i] for i in np.unique(np.linspace(0, len(names) - 1, n).round().astype(int))]  # noqa: E731
+    return model, pick(query_names, queries), pick(mapping_names, frames)
+
+
+class Seconds:
+    """The measured seconds of one work folder, kept in ``seconds.json`` across runs."""
+
+    def __init__(self, folder: Path):
+        self.path = folder / "seconds.json"
+        self.values: dict[str, float] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self.cached: set[str] = set(self.values)
+
+    def record(self, values: dict[str, float]) -> None:
+        self.values.update(values)
+        self.cached -= set(values)
+        self.path.write_text(json.dumps(self.values, indent=1))
+
+
+def build(frames: int, args: argparse.Namespace) -> tuple[colmap_project.Project, Path, Seconds]:
+    """The split's triangulation and its map, timed (stages that are done are read back)."""
+    work = (args.work_dir / f"frames-{frames}").resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    seconds = Seconds(work)
+    model, query_names, mapping_names = split(frames, args.queries)
+    start, triangulated = time.perf_counter(), steps.has_model(work / "sfm")
+    project = colmap_project.split_project(model, REDKITCHEN, work, query_names, args.source_features,
+                                           num_neighbors=args.num_neighbors, mapping_names=mapping_names)
+    if not triangulated:
+        seconds.record({"triangulation": time.perf_counter() - start})
+    map_dir = work / "map"
+    if not all((map_dir / done).is_file() for done in steps.MAP_BUILT):
+        result = build_map.main(project.mapping_model, REDKITCHEN, map_dir, preset="cpu", iterations=args.iterations,
+                                overwrite=map_dir.exists())
+        seconds.record(result["seconds"])
+    return project, map_dir, seconds
+
+
+def query_row(results: Path, gt: Path, list_test: Path) -> dict[str, float]:
+    """s/query (mean of the logs' totals) and the median translation error (cm) of a results file."""
+    metrics = steps.evaluate(gt, results, list_test)
+    logs = read_logs(results)["loc"]
+    return {"s/query": float(np.mean([e["timings"]["total"] for e in logs.values() if "timings" in e])),
+            "median cm": metrics["median_t_cm"]}
+
+
+def measure(frames: int, args: argparse.Namespace) -> dict[str, Any]:
+    """One N: build seconds per stage (sgloc and hloc) and per-query seconds and errors."""
+    project, map_dir, seconds = build(frames, args)
+    work = map_dir.parent
+    row: dict[str, Any] = {"frames": frames, "submaps": len(json.loads((map_dir / steps.SUBMAPS_DONE).read_text())
+                                                        ["submaps"]), "queries": {}}
+    for mode in MODES:
+        results = work / f"results_{mode}.txt"
+        steps.localize(map_dir, project.queries, REDKITCHEN, results, conf={"preset": mode})
+        row["queries"][f"sgloc {mode}"] = query_row(results, project.gt, project.list_test)
+    if args.hloc is not None:
+        mapping = sorted(im.name for im in load_reconstruction(project.mapping_model).images.values())
+        reference = hloc_reference.build_reference(load_reconstruction(project.mapping_model), REDKITCHEN, mapping,
+                                                   work / "hloc")
+        seconds.record({"hloc reference": reference.build_seconds} if "hloc reference" not in seconds.values
+                       else {})
+        pairs = hloc_reference.query_pairs(reference, project.queries, work / "hloc" / "pairs-exhaustive.txt")
+        results = work / "hloc" / "results_exhaustive.txt"
+        _, _, spent = hloc_reference.localize(reference, project.queries, pairs, results, prepend_camera_name=True,
+                                              config={"estimation": {"ransac": {"max_error": 12, "random_seed": 0}}})
+        metrics = steps.evaluate(project.gt, results, project.list_test)
+        row["queries"]["hloc (exhaustive)"] = {"s/query": sum(spent.values()) / metrics["num_images"],
+                                               "median cm": metrics["median_t_cm"]}
+    row["build"], row["cached"] = dict(seconds.values), sorted(seconds.cached)
+    return row
+
+
+def print_tables(rows: list[dict[str, Any]]) -> None:
+    has_hloc = any("hloc reference" in r["build"] for r in rows)
+    print("\nMap build, seconds per stage (RedKitchen, `cpu` preset):\n")
+    head = ["frames", "submaps", *BUILD_STAGES, "sgloc total"]
+    head += ["hloc reference", "sgloc / hloc"] if has_hloc else []
+    print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for r in rows:
+        b = r["build"]
+        total = sum(b.get(s, 0.0) for s in BUILD_STAGES)
+        cells = [str(r["frames"]), str(r["submaps"])]
+        cells += [f"{b[s]:.0f}{' (cached)' if s in r['cached'] else ''}" if s in b else "-" for s in BUILD_STAGES]
+        cells.append(f"{total:.0f}")
+        if has_hloc:
+            hloc = b.get("hloc reference")
+            cells += [f"{hloc:.0f}", f"{total / hloc:.1f}x"] if hloc else ["-", "-"]
+        print("| " + " | ".join(cells) + " |")
+    methods = list(dict.fromkeys(m for r in rows for m in r["queries"]))
+    print("\nPer query against the number of references (s/query, median cm):\n")
+    print("| references | " + " | ".join(methods) + " |\n|---|" + "---|" * len(methods))
+    for r in rows:
+        cells = [f"{r['queries'][m]['s/query']:.2f} s, {r['queries'][m]['median cm']:.2f} cm"
+                 if m in r["queries"] else "-" for m in methods]
+        print(f"| {r['frames']} | " + " | ".join(cells) + " |")
+
+
+def plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frames = [r["frames"] for r in rows]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    bottom = np.zeros(len(rows))
+    for stage in BUILD_STAGES:
+        values = np.array([r["build"].get(stage, 0.0) for r in rows])
+        left.bar([str(f) for f in frames], values, bottom=bottom, label=stage)
+        bottom += values
+    if any("hloc reference" in r["build"] for r in rows):
+        left.plot([str(f) for f in frames], [r["build"].get("hloc reference", np.nan) for r in rows], "k-o",
+                  label="hloc reference")
+    left.set(xlabel="mapping images", ylabel="seconds", title="map build")
+    left.legend(fontsize=7)
+    for method in dict.fromkeys(m for r in rows for m in r["queries"]):
+        right.plot(frames, [r["queries"].get(method, {}).get("s/query", np.nan) for r in rows], "-o", label=method)
+    right.set(xlabel="references (mapping images)", ylabel="seconds per query", title="query", ylim=(0, None))
+    right.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    logger.info(f"wrote {path}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", nargs="+", type=int, default=[20, 40, 80, 160], help="mapping images per map")
+    parser.add_argument("--queries", type=int, default=10, help="query frames (of 400-495)")
+    parser.add_argument("--iterations", type=int, help="mapping iterations (default: the cpu preset's)")
+    parser.add_argument("--source-features", default="sift", help="feature preset of the known-pose triangulation")
+    parser.add_argument("--num-neighbors", type=int, default=5, help="pairs per image in known-pose triangulation")
+    parser.add_argument("--hloc", nargs="?", type=Path, const=hloc_reference.SHARED_HLOC, default=None,
+                        help="also real hloc (an installed one, or the checkout at this path)")
+    parser.add_argument("--plot", type=Path, help="draw both tables into this PNG")
+    parser.add_argument("--work-dir", type=Path, default=localize.ROOT / "outputs" / "bench_cost")
+    args = parser.parse_args()
+    if not REDKITCHEN.is_dir():
+        raise SystemExit(f"{REDKITCHEN} not found")
+    if args.hloc is not None and hloc_reference.import_hloc(args.hloc) is None:
+        raise SystemExit(f"--hloc: no hloc package in {args.hloc} and none installed")
+    rows = [measure(n, args) for n in sorted(args.frames)]
+    print_tables(rows)
+    if args.plot:
+        plot(rows, args.plot)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+"""Tests for the cost benchmark's pure parts (benchmarks/cost.py): its RedKitchen splits, the seconds it keeps
+across runs, its tables and plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from benchmarks import cost
+
+from .conftest import shared_dataset
+
+
+def test_splits_take_evenly_spaced_frames_and_the_same_queries():
+    shared_dataset("7scenes_redkitchen")
+    _, queries, small = cost.split(20, 10)
+    _, same_queries, large = cost.split(80, 10)
+    frame = lambda name: int(name.split("frame-")[1][:6])  # noqa: E731
+    assert queries == same_queries and len(queries) == 10 and all(400 <= frame(n) <= 495 for n in queries)
+    assert len(small) == 20 and len(large) == 80 and all(frame(n) <= 395 for n in large)
+    assert frame(small[0]) == frame(large[0]) == 0 and frame(small[-1]) == frame(large[-1])
+
+
+def test_seconds_are_kept_and_read_back_as_cached(tmp_path: Path):
+    seconds = cost.Seconds(tmp_path)
+    seconds.record({"splats": 12.5, "submaps": 0.5})
+    assert seconds.cached == set()
+    again = cost.Seconds(tmp_path)
+    assert again.values == {"splats": 12.5, "submaps": 0.5} and again.cached == {"splats", "submaps"}
+    again.record({"splats": 10.0})  # measured anew in this run: no longer cached
+    assert again.cached == {"submaps"} and cost.Seconds(tmp_path).values["splats"] == 10.0
+
+
+def rows() -> list[dict]:
+    build = {"triangulation": 20.0, "splats": 200.0, "submaps": 1.0, "submap renders": 5.0,
+             "photo finish reference": 14.0, "hloc reference": 12.0}
+    return [{"frames": 20, "submaps": 8, "build": build, "cached": ["triangulation"],
+             "queries": {"sgloc pnp": {"s/query": 0.5, "median cm": 0.3},
+                         "hloc (exhaustive)": {"s/query": 0.7, "median cm": 0.4}}},
+            {"frames": 40, "submaps": 14, "build": {**build, "retrieval model": 60.0}, "cached": [],
+             "queries": {"sgloc pnp": {"s/query": 0.6, "median cm": 0.2}}}]
+
+
+def test_tables_total_the_stages_and_mark_cached_ones(capsys: pytest.CaptureFixture):
+    cost.print_tables(rows())
+    out = capsys.readouterr().out
+    assert "| 20 | 8 | 20 (cached) | 200 | 1 | - | 5 | 14 | 240 | 12 | 20.0x |" in out  # no model: 8 submaps
+    assert "| 40 | 14 | 20 | 200 | 1 | 60 | 5 | 14 | 300 | 12 | 25.0x |" in out
+    assert "| 20 | 0.50 s, 0.30 cm | 0.70 s, 0.40 cm |" in out and "| 40 | 0.60 s, 0.20 cm | - |" in out
+
+
+def test_plot_writes_a_png(tmp_path: Path):
+    path = tmp_path / "plots" / "cost.png"
+    cost.plot(rows(), path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
