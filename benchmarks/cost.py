@@ -1,11 +1,11 @@
 """What a map and a query cost, per stage, against real hloc, and how both scale with the number of mapping images.
 
-    python -m benchmarks.cost [--frames 20 40 80 160] [--queries 10] [--iterations N] [--source-features PRESET]
+    python -m benchmarks.cost [--frames 20 40 80] [--queries 10] [--iterations N] [--source-features PRESET]
         [--num-neighbors K] [--hloc [PATH]] [--plot PNG] [--work-dir DIR]
 
-RedKitchen's SfM pseudo ground truth (../shared/datasets/7scenes_redkitchen/sfm_pgt): for each N of ``--frames``,
-a map from N frames evenly spaced over frames 0-395, and the same ``--queries`` frames evenly spaced over 400-495
-queried against every one of them. Per N, in one run:
+RedKitchen's SfM pseudo ground truth (../shared/datasets/7scenes_redkitchen/sfm_pgt, every 5th frame): for each N
+of ``--frames``, a map from N of its frames evenly spaced over frames 0-395 (80 at most), and the same ``--queries``
+frames evenly spaced over 400-495 queried against every one of them. Per N, in one run:
 
 - the known-pose triangulation of the N frames without the queries (``--source-features``; the map's seed, what a
   COLMAP user's own model already holds), then ``sgloc map`` with the ``cpu`` preset, each of its stages timed
@@ -17,7 +17,8 @@ queried against every one of them. Per N, in one run:
 Prints the build table (seconds per stage, sgloc's total over hloc's) and the query table (s/query against the
 number of references), and with ``--plot`` draws both. Everything is cached under ``--work-dir``; a stage's seconds
 are stored when it runs (``WORK/N/seconds.json``) and shown from there, marked ``(cached)``, when a rerun finds its
-output. Timings mean something only on an otherwise idle machine, as ratios within one run.
+output, as are sgloc's query rows read back from the logs of a complete results file (hloc's queries run anew).
+Timings mean something only on an otherwise idle machine, as ratios within one run.
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ def split(frames: int, queries: int) -> tuple[Path, list[str], list[str]]:
     """(ground-truth model, query names, mapping names): ``frames`` frames evenly spaced over 0-395, ``queries``
     over 400-495."""
     model, _, query_names, mapping_names = localize.real_split("7scenes")
+    if frames > len(mapping_names):
+        raise SystemExit(f"--frames {frames}: {model} holds {len(mapping_names)} frames in 0-395 to map from")
     pick = lambda names, n: [names[i] for i in np.unique(np.linspace(0, len(names) - 1, n).round().astype(int))]  # noqa: E731
     return model, pick(query_names, queries), pick(mapping_names, frames)
 
@@ -97,14 +100,15 @@ def measure(frames: int, args: argparse.Namespace) -> dict[str, Any]:
                                                         ["submaps"]), "queries": {}}
     for mode in MODES:
         results = work / f"results_{mode}.txt"
+        cached = steps.is_complete(results, project.queries)
         steps.localize(map_dir, project.queries, REDKITCHEN, results, conf={"preset": mode})
-        row["queries"][f"sgloc {mode}"] = query_row(results, project.gt, project.list_test)
+        row["queries"][f"sgloc {mode}"] = {**query_row(results, project.gt, project.list_test), "cached": cached}
     if args.hloc is not None:
         mapping = sorted(im.name for im in load_reconstruction(project.mapping_model).images.values())
         reference = hloc_reference.build_reference(load_reconstruction(project.mapping_model), REDKITCHEN, mapping,
                                                    work / "hloc")
-        seconds.record({"hloc reference": reference.build_seconds} if "hloc reference" not in seconds.values
-                       else {})
+        if "hloc reference" not in seconds.values:  # a reference found built keeps the seconds that built it
+            seconds.record({"hloc reference": reference.build_seconds})
         pairs = hloc_reference.query_pairs(reference, project.queries, work / "hloc" / "pairs-exhaustive.txt")
         results = work / "hloc" / "results_exhaustive.txt"
         _, _, spent = hloc_reference.localize(reference, project.queries, pairs, results, prepend_camera_name=True,
@@ -130,14 +134,15 @@ def print_tables(rows: list[dict[str, Any]]) -> None:
         cells.append(f"{total:.0f}")
         if has_hloc:
             hloc = b.get("hloc reference")
-            cells += [f"{hloc:.0f}", f"{total / hloc:.1f}x"] if hloc else ["-", "-"]
+            cells += ([f"{hloc:.0f}{' (cached)' if 'hloc reference' in r['cached'] else ''}", f"{total / hloc:.1f}x"]
+                      if hloc else ["-", "-"])
         print("| " + " | ".join(cells) + " |")
     methods = list(dict.fromkeys(m for r in rows for m in r["queries"]))
     print("\nPer query against the number of references (s/query, median cm):\n")
     print("| references | " + " | ".join(methods) + " |\n|---|" + "---|" * len(methods))
     for r in rows:
-        cells = [f"{r['queries'][m]['s/query']:.2f} s, {r['queries'][m]['median cm']:.2f} cm"
-                 if m in r["queries"] else "-" for m in methods]
+        cells = [f"{q['s/query']:.2f} s, {q['median cm']:.2f} cm{' (cached)' if q.get('cached') else ''}"
+                 if (q := r["queries"].get(m)) else "-" for m in methods]
         print(f"| {r['frames']} | " + " | ".join(cells) + " |")
 
 
@@ -161,6 +166,8 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     left.legend(fontsize=7)
     for method in dict.fromkeys(m for r in rows for m in r["queries"]):
         right.plot(frames, [r["queries"].get(method, {}).get("s/query", np.nan) for r in rows], "-o", label=method)
+    right.set_xscale("log", base=2)
+    right.set_xticks(frames, [str(f) for f in frames])
     right.set(xlabel="references (mapping images)", ylabel="seconds per query", title="query", ylim=(0, None))
     right.legend(fontsize=7)
     fig.tight_layout()
@@ -171,7 +178,8 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", nargs="+", type=int, default=[20, 40, 80, 160], help="mapping images per map")
+    parser.add_argument("--frames", nargs="+", type=int, default=[20, 40, 80],
+                        help="mapping images per map (at most 80: the pseudo ground truth's frames in 0-395)")
     parser.add_argument("--queries", type=int, default=10, help="query frames (of 400-495)")
     parser.add_argument("--iterations", type=int, help="mapping iterations (default: the cpu preset's)")
     parser.add_argument("--source-features", default="sift", help="feature preset of the known-pose triangulation")

@@ -20,6 +20,8 @@ def test_splits_take_evenly_spaced_frames_and_the_same_queries():
     assert queries == same_queries and len(queries) == 10 and all(400 <= frame(n) <= 495 for n in queries)
     assert len(small) == 20 and len(large) == 80 and all(frame(n) <= 395 for n in large)
     assert frame(small[0]) == frame(large[0]) == 0 and frame(small[-1]) == frame(large[-1])
+    with pytest.raises(SystemExit, match="holds 80 frames"):  # a larger map than the pseudo ground truth allows
+        cost.split(160, 10)
 
 
 def test_seconds_are_kept_and_read_back_as_cached(tmp_path: Path):
@@ -36,10 +38,10 @@ def rows() -> list[dict]:
     build = {"triangulation": 20.0, "splats": 200.0, "submaps": 1.0, "submap renders": 5.0,
              "photo finish reference": 14.0, "hloc reference": 12.0}
     return [{"frames": 20, "submaps": 8, "build": build, "cached": ["triangulation"],
-             "queries": {"sgloc pnp": {"s/query": 0.5, "median cm": 0.3},
+             "queries": {"sgloc pnp": {"s/query": 0.5, "median cm": 0.3, "cached": True},
                          "hloc (exhaustive)": {"s/query": 0.7, "median cm": 0.4}}},
             {"frames": 40, "submaps": 14, "build": {**build, "retrieval model": 60.0}, "cached": [],
-             "queries": {"sgloc pnp": {"s/query": 0.6, "median cm": 0.2}}}]
+             "queries": {"sgloc pnp": {"s/query": 0.6, "median cm": 0.2, "cached": False}}}]
 
 
 def test_tables_total_the_stages_and_mark_cached_ones(capsys: pytest.CaptureFixture):
@@ -47,7 +49,7 @@ def test_tables_total_the_stages_and_mark_cached_ones(capsys: pytest.CaptureFixt
     out = capsys.readouterr().out
     assert "| 20 | 8 | 20 (cached) | 200 | 1 | - | 5 | 14 | 240 | 12 | 20.0x |" in out  # no model: 8 submaps
     assert "| 40 | 14 | 20 | 200 | 1 | 60 | 5 | 14 | 300 | 12 | 25.0x |" in out
-    assert "| 20 | 0.50 s, 0.30 cm | 0.70 s, 0.40 cm |" in out and "| 40 | 0.60 s, 0.20 cm | - |" in out
+    assert "| 20 | 0.50 s, 0.30 cm (cached) | 0.70 s, 0.40 cm |" in out and "| 40 | 0.60 s, 0.20 cm | - |" in out
 
 
 def test_plot_writes_a_png(tmp_path: Path):
