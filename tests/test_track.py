@@ -39,7 +39,8 @@ def one_thread():
 @pytest.fixture(autouse=True)
 def mapping_views_as_candidates(monkeypatch):
     """Retrieval's candidates: every mapping view's pose (the room has six), without its networks, which take
-    longer to load than these tests take to run; the filter and the refinement choose among them as ever."""
+    longer to load than these tests take to run; the filter and the refinement choose among them as ever (also
+    where the room's few submaps would make every submap a candidate)."""
 
     def coarse_candidates(self, image, camera):
         views = sorted(self.map.reference.images.values(), key=lambda im: im.name)
@@ -47,6 +48,7 @@ def mapping_views_as_candidates(monkeypatch):
                 {"method": "global", "reason": None, "timings": {}})
 
     monkeypatch.setattr(Localizer, "coarse_candidates", coarse_candidates)
+    monkeypatch.setattr(Localizer, "takes_every_submap", property(lambda self: False))
 
 
 @pytest.fixture(scope="module")
@@ -321,6 +323,7 @@ TRACK = """
                 {"method": "global", "reason": None, "timings": {}})
 
     Localizer.coarse_candidates = coarse_candidates
+    Localizer.takes_every_submap = property(lambda self: False)
     with limit_threads(1, 1):
         track.main(sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], {"execution": {"num_threads": 1}},
                    resume=sys.argv[5] == "resume", save_every=0)

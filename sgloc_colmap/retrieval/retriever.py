@@ -34,7 +34,8 @@ from .storage import INFO, RETRIEVAL_DIR, GlobalIndex, RetrievalModel, read_mode
 from .train import RETRIEVAL_FILES, segmenter_conf
 
 METHODS = ("semantic", "global")
-NO_MODEL = "the map has no trained retrieval model (train it with train_retrieval or `sgloc map`)"
+NO_MODEL = ("the map has no trained retrieval model (train it with train_retrieval or `sgloc map`; a map of at "
+            "most topk submaps needs one only for a smaller topk: `sgloc map --resume --train-retrieval`)")
 STALE_MODEL = "the retrieval model was trained on other submaps (retrain it with train_retrieval)"
 
 
