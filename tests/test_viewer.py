@@ -17,6 +17,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pycolmap
@@ -24,6 +25,7 @@ import pytest
 import torch
 
 import sgloc_colmap.localize_sfm as localize_sfm
+import sgloc_colmap.viewer as viewer
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.io import rigid_from_matrix, write_image, write_pairs
 from sgloc_colmap.mapping import SplatMap
@@ -31,7 +33,7 @@ from sgloc_colmap.mapping.gaussians import sh_to_rgb0
 from sgloc_colmap.mapping.instances import instance_table
 from sgloc_colmap.mapping.ply import params_from_fields, read_ply, write_ply
 from sgloc_colmap.mapping.splat_map import record_files
-from sgloc_colmap.submaps import build_submaps
+from sgloc_colmap.submaps import build_submaps, load_submaps
 from sgloc_colmap.threads import limit_threads
 from sgloc_colmap.viewer import serve
 
@@ -142,6 +144,18 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("more_than_topk", [False, True])
+def test_asks_for_a_retrieval_model_only_where_the_localizer_ranks_submaps(scene, caplog, monkeypatch,
+                                                                          more_than_topk):
+    num_submaps = len(load_submaps(scene["map"]))
+    topk = num_submaps - 1 if more_than_topk else num_submaps  # the localizer takes every submap up to topk
+    monkeypatch.setattr(viewer, "LocalizerConf", lambda: SimpleNamespace(topk=topk))
+    server = serve(scene["map"], port=0)
+    server.stop()
+    assert f"{num_submaps} submaps" in caplog.text
+    assert ("no semantic retrieval model" in caplog.text) == more_than_topk
 
 
 def test_busy_port_is_refused(scene):
