@@ -376,3 +376,9 @@ def _commented(head: str, doc: str) -> list[str]:
     wrapped = textwrap.wrap(doc, max(40, LINE_WIDTH - column - 2), break_on_hyphens=False)
     first, rest = (wrapped[0], wrapped[1:]) if len(head) <= 48 else ("", wrapped)
     return [f"{head}  # {first}".rstrip(), *(f"{' ' * column}# {line}" for line in rest)]
+
+
+def check_threads(threads: int | str | None, name: str) -> None:
+    """Raise InputError unless ``threads`` is a thread count a conf can hold: an int >= 1, "auto" or None."""
+    if threads is not None and threads != "auto" and not (isinstance(threads, int) and threads >= 1):
+        raise InputError(f"{name} must be an int >= 1, 'auto' or None, got {threads!r}")

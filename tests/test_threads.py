@@ -14,7 +14,8 @@ import torch
 
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.localization import make_conf
-from sgloc_colmap.threads import FreeCores, limit_threads, usable_cores
+from sgloc_colmap.retrieval import make_retrieval_conf
+from sgloc_colmap.threads import FreeCores, limit_threads, resolve_threads, usable_cores
 
 
 def test_limit_threads_sets_and_restores_every_pool():
@@ -96,6 +97,14 @@ def test_localizer_conf_takes_auto_threads():
     assert make_conf({"num_threads": 2}).num_threads == 2
     with pytest.raises(InputError, match="num_threads must be an int >= 1, 'auto' or None"):
         make_conf({"num_threads": "all"})
+
+
+def test_retrieval_training_takes_auto_threads_and_resolves_them_to_the_free_cores():
+    assert make_retrieval_conf().num_threads == "auto" and make_retrieval_conf({"num_threads": 1}).num_threads == 1
+    with pytest.raises(InputError, match="num_threads must be an int >= 1, 'auto' or None, got 0"):
+        make_retrieval_conf({"num_threads": 0})
+    assert resolve_threads(3) == 3 and resolve_threads(None) is None
+    assert 1 <= resolve_threads("auto", sample_seconds=0.05) <= usable_cores()
 
 
 def test_localizer_sizes_its_pools_to_the_free_cores(room_map):

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from ..conf import RenamedFields, build_conf, check_nested, doc_field
+from ..conf import RenamedFields, build_conf, check_nested, check_threads, doc_field
 from ..errors import InputError
 from ..features.conf import resolve_conf
 from ..retrieval.retriever import METHODS as RETRIEVAL_METHODS
@@ -256,9 +256,7 @@ class LocalizerConf(RenamedFields):
             raise InputError(f"icomma.lambda_match must be in [0, 1], got {icomma.lambda_match}")
         if len(icomma.levels) != len(icomma.steps) or not icomma.levels:
             raise InputError("icomma.levels and icomma.steps must have the same (non-zero) length")
-        threads = self.execution.num_threads
-        if threads is not None and threads != "auto" and not (isinstance(threads, int) and threads >= 1):
-            raise InputError(f"execution.num_threads must be an int >= 1, 'auto' or None, got {threads!r}")
+        check_threads(self.execution.num_threads, "execution.num_threads")
         if not 0.0 < finish.guided_ratio <= 1.0:
             raise InputError(f"finish.guided_ratio must be in (0, 1], got {finish.guided_ratio}")
         if not finish.guided_px or min(finish.guided_px) <= 0:

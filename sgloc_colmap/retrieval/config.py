@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..conf import build_conf, check_nested, doc_field
+from ..conf import build_conf, check_nested, check_threads, doc_field
 from ..errors import InputError
 from ..segmentation.segmenters import resolve_segmenter_conf
 from .encoders import resolve_encoder_conf
@@ -61,9 +61,7 @@ class RetrievalConf:
             raise InputError(f"dim ({self.dim}) must be a multiple of heads ({self.heads})")
         if not (self.tau > 0 and self.lr > 0 and 0 <= self.instance_dropout < 1):
             raise InputError("tau and lr must be > 0 and instance_dropout in [0, 1)")
-        threads = self.num_threads
-        if threads is not None and threads != "auto" and not (isinstance(threads, int) and threads >= 1):
-            raise InputError(f"num_threads must be an int >= 1, 'auto' or None, got {threads!r}")
+        check_threads(self.num_threads, "num_threads")
         if self.segmenter is not None:
             check_nested("segmenter", resolve_segmenter_conf, self.segmenter)
         check_nested("encoder", resolve_encoder_conf, self.encoder)
