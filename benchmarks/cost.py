@@ -87,9 +87,7 @@ def build(frames: int, args: argparse.Namespace) -> tuple[colmap_project.Project
 def query_row(results: Path, gt: Path, list_test: Path) -> dict[str, float]:
     """s/query (mean of the logs' totals) and the median translation error (cm) of a results file."""
     metrics = steps.evaluate(gt, results, list_test)
-    logs = read_logs(results)["loc"]
-    return {"s/query": float(np.mean([e["timings"]["total"] for e in logs.values() if "timings" in e])),
-            "median cm": metrics["median_t_cm"]}
+    return {"s/query": localize.mean_stages(read_logs(results))["total"], "median cm": metrics["median_t_cm"]}
 
 
 def measure(frames: int, args: argparse.Namespace) -> dict[str, Any]:
