@@ -73,7 +73,7 @@ import numpy as np
 from benchmarks import hloc_baseline
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import logger
-from sgloc_colmap.conf import parse_assignments
+from sgloc_colmap.conf import merge, parse_assignments
 from sgloc_colmap.features import confs as feature_confs
 from sgloc_colmap.io import load_reconstruction, parse_image_list, read_logs
 from sgloc_colmap.localization import PRESETS, make_conf
@@ -218,11 +218,12 @@ def print_profiles(rows: list[tuple[str, str, dict]]) -> None:
 
 
 def run_sgloc(prepared: Prepared, mode: str, work: Path, queries: Path, list_test: Path, topk: int | None,
-              threads: int | str | None = None, tag: str = "") -> dict:
-    """One sgloc row; ``threads``: the localizer's ``num_threads``; ``tag`` tells the results of a variant apart."""
+              threads: int | str | None = None, tag: str = "", overrides: dict[str, Any] | None = None) -> dict:
+    """One sgloc row; ``threads``: the localizer's ``num_threads``; ``tag`` tells the results of a variant apart;
+    ``overrides``: fields set on the mode's preset (nested dicts for the sections; the suite's variants)."""
     suffix = "".join(f"_{part}" for part in (f"threads-{threads}" if threads is not None else "", tag) if part)
     results = work / f"results_sgloc_{mode}_{queries.stem}{suffix}.txt"
-    conf = {"preset": mode, **({} if threads is None else {"num_threads": threads})}  # the mode's preset as is
+    conf = merge({"preset": mode, **({} if threads is None else {"num_threads": threads})}, overrides or {})
     fresh = not results.is_file()  # a whole batch in this call (not a resumed or a skipped one)
     start = time.perf_counter()
     steps.localize(prepared.map_dir, queries, prepared.images, results, make_conf(mode).refine, topk, conf=conf)

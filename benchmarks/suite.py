@@ -48,8 +48,9 @@ from benchmarks import localize
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import logger
 from sgloc_colmap.conf import parse_assignments
+from sgloc_colmap.errors import InputError
 from sgloc_colmap.io import atomic_write, load_reconstruction, registered_images, write_image_list
-from sgloc_colmap.localization import make_conf
+from sgloc_colmap.localization import PRESETS, Localizer, make_conf
 
 ROOT = Path(__file__).resolve().parents[1]
 ROW_FORMAT = 1  # what a cached row holds; part of every key
@@ -62,7 +63,10 @@ DEFAULT_MODES = ("pnp", "pnp+photos", "none")
 ANCHORS = {"hloc-sift": "sift", "hloc-sift-dense": "sift-dense", "hloc-disk": "disk"}
 DISK_KEYPOINTS = {"redkitchen": 2048}
 QUICK_ANCHORS = ("hloc-sift",)
-SGLOC_SOURCES = ("sgloc_colmap", "data_tools", "recipes", "benchmarks/localize.py")
+# what a map build runs (the package's localizer too: it precomputes the submaps' views), and what a mode's row
+# runs besides: an edit of the benchmark's localization rows does not rebuild the maps
+MAP_SOURCES = ("sgloc_colmap", "data_tools", "recipes")
+SGLOC_SOURCES = (*MAP_SOURCES, "benchmarks/localize.py")
 # what the known-pose triangulation of a split runs: a localizer edit does not redo it
 SPLIT_SOURCES = ("data_tools", "sgloc_colmap/features", "sgloc_colmap/io", "recipes/colmap_project.py",
                  "recipes/steps.py")
@@ -124,6 +128,25 @@ class SuiteResult:
 
     rows: list[Row] = field(default_factory=list)
     failures: list[tuple[str, str, str, str]] = field(default_factory=list)
+
+
+def parse_variant(method: str) -> tuple[str, dict[str, Any]]:
+    """A suite mode: a localizer preset, or ``PRESET@FIELD=VALUE[@FIELD=VALUE...]`` (``--variants``: the preset
+    with those fields set, e.g. ``pnp+photos@max_side=512@pnp.iterations=3``) -> (preset, nested overrides).
+
+    Raises:
+        InputError: an unknown preset or an item without ``=``.
+    """
+    preset, *items = method.split("@")
+    if preset not in PRESETS:
+        raise InputError(f"suite mode {method!r}: unknown localizer preset {preset!r} (one of {', '.join(PRESETS)})")
+    return preset, parse_assignments(items)
+
+
+def variant_conf(method: str) -> Any:
+    """The LocalizerConf of a suite mode (:func:`parse_variant`); InputError where it cannot work."""
+    preset, overrides = parse_variant(method)
+    return make_conf({"preset": preset, **overrides})
 
 
 def both_ways(names: list[str]) -> list[tuple[str, list[str], list[str]]]:
@@ -277,13 +300,14 @@ class Suite:
         self.args = args
         self.work = Path(args.work_dir).resolve()
         self.sgloc_code, self.split_code = sgloc_code_version(), sgloc_code_version(sources=SPLIT_SOURCES)
+        self.map_code = sgloc_code_version(sources=MAP_SOURCES)
         self.hloc_root = Path(args.hloc or hloc_reference.SHARED_HLOC)
         self.anchor_code = anchor_code_version(self.hloc_root)
         self.git = git_describe()
         self.overrides = parse_assignments(args.assignments)
         self.built: set[Path] = set()  # the maps this run built: not "(cached)" for its other modes
-        logger.info(f"[suite] code versions: sgloc {self.sgloc_code}, splits {self.split_code}, anchors "
-                    f"{self.anchor_code} (git {self.git})")
+        logger.info(f"[suite] code versions: sgloc {self.sgloc_code}, maps {self.map_code}, splits "
+                    f"{self.split_code}, anchors {self.anchor_code} (git {self.git})")
 
     def split_project(self, split: Split) -> tuple[colmap_project.Project, Path] | None:
         conf = {"scene": split.scene, "split": split.name, "queries": split.queries, "mapping": split.mapping,
@@ -304,11 +328,11 @@ class Suite:
         return make_mapping_conf(self.args.preset, iterations=self.args.iterations, seed=seed, **self.overrides)
 
     def mode_rows(self, split: Split, project: colmap_project.Project, folder: Path, seed: int) -> list[Row]:
-        map_key = cache_key({"mapping": self.map_conf(seed), "model": folder.name}, self.sgloc_code)
+        map_key = cache_key({"mapping": self.map_conf(seed), "model": folder.name}, self.map_code)
         map_dir = folder / "maps" / f"seed{seed}-{map_key}"
         rows = []
         for mode in self.args.modes:
-            conf = {"localizer": make_conf(mode), "topk": self.args.topk, "threads": self.args.threads,
+            conf = {"localizer": variant_conf(mode), "topk": self.args.topk, "threads": self.args.threads,
                     "map": map_key}
             key = cache_key(conf, self.sgloc_code)
             out = folder / "results" / f"{slug(mode)}-seed{seed}-{key}"
@@ -331,8 +355,12 @@ class Suite:
         prepared = localize.Prepared(map_dir, project.mapping_model, split.images, project.queries,
                                      project.list_test, split.model, self.args.source_features)
         out.mkdir(parents=True, exist_ok=True)
-        result = localize.run_sgloc(prepared, mode, out, project.queries, project.list_test, self.args.topk,
-                                    self.args.threads)
+        preset, overrides = parse_variant(mode)
+        if overrides:  # what `sgloc map` makes for the default conf, made for the variant's before it is timed
+            localizer = Localizer(map_dir, variant_conf(mode))
+            localizer.precompute_views(), localizer.precompute_photo_features()
+        result = localize.run_sgloc(prepared, preset, out, project.queries, project.list_test, self.args.topk,
+                                    self.args.threads, overrides=overrides)
         row = Row(split.scene, split.name, mode, seed, result["metrics"]["per_image"], result["stages"]["total"],
                   localize.map_build_seconds(map_dir), key, self.sgloc_code, self.git)
         store_row(out / "row.json", row)
@@ -510,6 +538,9 @@ def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
                         "--quick 1)")
     parser.add_argument("--anchors", nargs="+", choices=tuple(ANCHORS), help="suite anchors (default: all; --quick: "
                         f"{' '.join(QUICK_ANCHORS)})")
+    parser.add_argument("--variants", nargs="+", default=[], metavar="PRESET@FIELD=VALUE",
+                        help="suite: more modes, each a localizer preset with fields set (PRESET@FIELD=VALUE"
+                        "[@FIELD=VALUE...], e.g. pnp+photos@max_side=512), on the same maps as the modes")
     parser.add_argument("--cached-only", action="store_true", help="suite: print the rows cached for the current "
                         "code and confs, compute nothing")
     parser.add_argument("--level", type=float, default=0.9, help="suite: bootstrap interval level")
@@ -522,7 +553,12 @@ def run(args: argparse.Namespace) -> SuiteResult:
     args.scenes = args.scenes or list(QUICK_SCENES if quick else SCENES)
     args.builds = args.builds or (1 if quick else 3)
     args.anchors = args.anchors or list(QUICK_ANCHORS if quick else ANCHORS)
-    args.modes = args.modes or list(QUICK_MODES if quick else DEFAULT_MODES)
+    args.modes = [*(args.modes or (QUICK_MODES if quick else DEFAULT_MODES)), *args.variants]
+    for mode in args.variants:  # a bad variant stops the run before any map is built
+        try:
+            variant_conf(mode)
+        except InputError as exc:
+            raise SystemExit(f"--variants: {exc}") from None
     args.iterations = args.iterations or (500 if quick else None)
     args.work_dir = args.work_dir or ROOT / "outputs" / "suite"
     if hloc_reference.import_hloc(args.hloc or hloc_reference.SHARED_HLOC) is None:

@@ -14,6 +14,7 @@ import pytest
 
 from benchmarks import suite
 from recipes import hloc_reference
+from sgloc_colmap.errors import InputError
 
 from .conftest import shared_dataset
 
@@ -90,6 +91,20 @@ def test_a_row_reads_back_cached_with_its_failures():
     assert suite.Row.from_json(back.to_json()) == back
 
 
+def test_a_variant_is_a_preset_with_fields_set():
+    preset, overrides = suite.parse_variant("pnp+photos@max_side=512@pnp.iterations=3")
+    assert (preset, overrides) == ("pnp+photos", {"max_side": 512, "pnp": {"iterations": 3}})
+    conf = suite.variant_conf("pnp+photos@max_side=512@pnp.iterations=3")
+    assert (conf.photos, conf.max_side, conf.pnp.iterations, conf.pnp.pool_rounds) == (3, 512, 3, 2)
+    assert suite.parse_variant("pnp") == ("pnp", {})
+    with pytest.raises(InputError, match="unknown localizer preset 'pnpx'"):
+        suite.parse_variant("pnpx@max_side=512")
+    with pytest.raises(InputError, match="field=value"):
+        suite.parse_variant("pnp@max_side")
+    with pytest.raises(InputError):  # a field that does not exist
+        suite.variant_conf("pnp@no_such_field=1")
+
+
 def test_both_ways_queries_every_image_once():
     names = [f"{i:04d}.jpg" for i in range(19)]
     splits = suite.both_ways(list(reversed(names)))
@@ -163,8 +178,9 @@ def test_offline_disk_and_lightglue_resolve_the_wheels_weights(tmp_path: Path, m
 def test_the_code_versions_read_every_source_they_name():
     hloc_or_skip()
     versions = {suite.sgloc_code_version(), suite.sgloc_code_version(sources=suite.SPLIT_SOURCES),
+                suite.sgloc_code_version(sources=suite.MAP_SOURCES),
                 suite.anchor_code_version(hloc_reference.SHARED_HLOC)}
-    assert len(versions) == 3
+    assert len(versions) == 4
     with pytest.raises(FileNotFoundError):  # a source that moved is not silently left out of the version
         suite.source_digest([suite.ROOT / "no_such_module.py"])
 
