@@ -161,8 +161,9 @@ def open_setup(reference_sfm: str | Path | pycolmap.Reconstruction | None, retri
         if not image_dir.is_dir():
             raise InputError("query image folder not found (pass images=)", image_dir)
         localizer = Localizer(map_dir, conf, source_model=photos_model, source_images=photos_images)
-        if pairs is None:
-            localizer.retriever  # noqa: B018 - fail now, not at every query, when the map has no submaps
+        # fail now, not at every query, when the map has no submaps (or no usable retrieval model: a warning)
+        if pairs is None and not localizer.takes_every_submap:
+            localizer.retriever  # noqa: B018
     return Setup(localizer.map.reference if reference is None else reference, localizer, structure, pairs,
                  image_dir, ransac_thresh)
 
@@ -312,9 +313,8 @@ def db_of_candidates(setup: Setup, candidates: list[PoseCandidate]) -> list[int]
     for c in candidates:
         name = c.source
         if c.submap_id is not None:
-            retriever = setup.localizer.retriever
-            submap = next(s for s in retriever.submaps if s.id == c.submap_id)
-            name = views_by_proximity(submap, retriever.views.views)[0]
+            submap = next(s for s in setup.localizer.submaps if s.id == c.submap_id)
+            name = views_by_proximity(submap, setup.localizer.map_views.views)[0]
         if name in ids and name not in names:
             names.append(name)
     return [ids[n] for n in names]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -10,11 +11,12 @@ import pycolmap
 import pytest
 
 import sgloc_colmap.build_map as build_map
+import sgloc_colmap.localize_sfm as localize_sfm
 import sgloc_colmap.mapping.trainer as trainer_module
 from data_tools import triangulation
 from sgloc_colmap.cli import main as cli_main
 from sgloc_colmap.errors import InputError
-from sgloc_colmap.io import load_image, load_reconstruction
+from sgloc_colmap.io import load_image, load_reconstruction, read_logs, write_image_list
 from sgloc_colmap.localization import Localizer
 from sgloc_colmap.localization.localizer import EVERY_SUBMAP
 from sgloc_colmap.mapping import FORMAT_VERSION
@@ -115,7 +117,8 @@ def test_a_damaged_stage_file_is_named_and_resume_remakes_it(built: tuple[Path, 
 
 
 def test_a_map_of_at_most_topk_submaps_trains_no_model_and_localizes_from_every_submap(
-        built: tuple[Path, dict], mapping_project: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        built: tuple[Path, dict], mapping_project: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
     out = tmp_path / "map"
     shutil.copytree(built[0], out)
     shutil.rmtree(out / "retrieval")
@@ -134,6 +137,15 @@ def test_a_map_of_at_most_topk_submaps_trains_no_model_and_localizes_from_every_
     assert {c.submap_id for c in out_pose.candidates} == {s.id for s in localizer.submaps}
     psnrs = [c.psnr for c in out_pose.candidates]
     assert psnrs == sorted(psnrs, reverse=True)  # unranked: the filter's order is theirs
+    # hloc's call on such a map neither loads a retrieval model nor warns that it has none
+    queries = tmp_path / "queries.txt"
+    write_image_list(queries, [(name, image.camera)])
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="sgloc_colmap"):
+        localize_sfm.main(None, queries, results=tmp_path / "results.txt", map=out, images=mapping_project["images"])
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "retrieval model" in r.getMessage()]
+    logs = read_logs(tmp_path / "results.txt")["loc"][name]
+    assert logs["retrieval"]["method"] == EVERY_SUBMAP and logs["db"]  # the mapping views nearest the candidates
     # a smaller topk than the submaps ranks them again (global features, as there is no model)
     ranked = Localizer(out, {"topk": 1}).localize(pixels, camera)
     assert ranked.retrieval["method"] == "global" and len(ranked.candidates) == 1

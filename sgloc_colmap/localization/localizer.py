@@ -26,7 +26,7 @@ from ..errors import InputError
 from ..features import resolve_conf, reuse_dense_passes
 from ..io import as_rigid, atomic_write, matrix_from_rigid, rigid_from_matrix, scaled_size
 from ..mapping import SplatMap
-from ..submaps import Submap, load_submaps
+from ..submaps import MapViews, Submap, load_submaps
 from ..threads import FreeCores, limit_threads
 from .config import LocalizerConf, make_conf
 from .filtering import candidate_psnrs, keep_mask
@@ -147,13 +147,11 @@ class Localizer:
         of its mapping image in the source model (as a query taken with that camera sees it: undistorted, at the
         working resolution), into the disk cache; ``MAP_DIR/cache/render_views/precomputed.json`` says how many and
         how long it took to make them. Returns that record (``{"views", "rendered", "seconds"}``)."""
-        from ..submaps import MapViews, load_submaps
-
         start, before = time.perf_counter(), self.views.misses
-        cameras = MapViews(self.map_dir).source_cameras or {}
+        cameras = self.map_views.source_cameras or {}
         reference = {im.name: self.map.reference.cameras[im.camera_id] for im in self.map.reference.images.values()}
         working: dict[str, tuple[pycolmap.Camera, pycolmap.Camera]] = {}
-        submaps = load_submaps(self.map_dir)
+        submaps = self.submaps
         for submap in submaps:
             camera = cameras.get(submap.image_name) or reference[submap.image_name]
             key = str(camera)
@@ -207,6 +205,11 @@ class Localizer:
     def submaps(self) -> list[Submap]:
         """The map's submaps (InputError when it has none)."""
         return load_submaps(self.map_dir)
+
+    @functools.cached_property
+    def map_views(self) -> MapViews:
+        """The views the map was built from (its reference model's posed images)."""
+        return MapViews(self.map_dir)
 
     @property
     def takes_every_submap(self) -> bool:
