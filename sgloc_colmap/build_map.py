@@ -28,7 +28,8 @@ from typing import Any
 from . import logger, mapping
 from .conf import add_conf_arguments, conf_from_args
 from .errors import InputError
-from .localization import Localizer, LocalizerConf
+from .localization import PHOTOS_PRESET, Localizer, LocalizerConf
+from .localization import make_conf as make_localizer_conf
 from .mapping.config import PRESETS
 from .mapping.pipeline import default_preset, lock_map_dir
 from .mapping.splat_map import MAP_JSON, REBUILD, map_problem, read_map_info
@@ -114,9 +115,11 @@ def main(
                 retrieval_info = train_retrieval(out, retrieval_conf, images)
         lap("retrieval model")
         # what the localizer would otherwise make at its first queries: the submaps' renders for the mapping
-        # cameras, the mapping photos' features (those already on disk are kept)
+        # cameras, at the default preset's working resolution and at pnp+photos' (the mode to use), the mapping
+        # photos' features (those already on disk are kept)
         localizer = Localizer(out)
-        views = localizer.precompute_views()
+        finish_side = make_localizer_conf(PHOTOS_PRESET).max_side
+        views = localizer.precompute_views(max_sides=[finish_side] if finish_side else [])
         lap("submap renders")
         photo_features = localizer.precompute_photo_features()
         lap("photo finish reference")

@@ -116,6 +116,20 @@ def test_a_damaged_stage_file_is_named_and_resume_remakes_it(built: tuple[Path, 
     assert result["retrieval"] is not None and SemanticRetriever.load(out).unavailable is None
 
 
+def test_the_submaps_views_are_made_at_other_working_resolutions_too(built: tuple[Path, dict],
+                                                                      tmp_path: Path) -> None:
+    out = tmp_path / "map"
+    shutil.copytree(built[0], out)
+    localizer = Localizer(out)
+    num_submaps = len(localizer.submaps)
+    # the test images (64 px) are under pnp+photos' 512: sgloc map made one resolution's views
+    assert built[1]["views"]["views"] == 2 * num_submaps
+    record = localizer.precompute_views(max_sides=[32])
+    assert record == {**record, "views": 4 * num_submaps, "rendered": 2 * num_submaps}
+    small = Localizer(out, {"max_side": 32})  # a preset at that resolution finds every view made
+    assert small.precompute_views() == record and small.views.misses == 0
+
+
 def test_a_map_of_at_most_topk_submaps_trains_no_model_and_localizes_from_every_submap(
         built: tuple[Path, dict], mapping_project: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         caplog: pytest.LogCaptureFixture) -> None:

@@ -42,8 +42,8 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     thread pools sized to the free cores; pnp+photos-disk matches by DISK + LightGlue and finishes through the
     source model as is."""
     fast, disk = localizer_conf("pnp+photos"), localizer_conf("pnp+photos-disk")
-    assert (fast.features, fast.finish_features, fast.pnp.iterations, fast.pnp.pool_rounds,
-            fast.execution.num_threads) == ("sift", "sift-dense", 4, 2, "auto")
+    assert (fast.features, fast.finish_features, fast.pnp.iterations, fast.pnp.pool_rounds, fast.max_side,
+            fast.execution.num_threads) == ("sift", "sift-dense", 4, 2, 512, "auto")
     assert fast.finish.guided_ratio == 0.8 and disk.finish.guided_ratio == 0.9
     assert disk.features == disk.finish_features == "disk+lightglue" and disk.finish.features is None
     assert (disk.photos, disk.candidates.accept_inliers, disk.pnp.iterations, disk.pnp.pool_rounds) == (3, 50, 3, 1)
@@ -69,7 +69,7 @@ FLAT_DEFAULTS = {
     "backend": None, "num_threads": "auto",
 }
 FLAT_PRESETS = {
-    "pnp": {}, "pnp+icomma": {"pnp_icomma_steps": 20}, "pnp+photos": {"photos": 3},
+    "pnp": {}, "pnp+icomma": {"pnp_icomma_steps": 20}, "pnp+photos": {"photos": 3, "max_side": 512},
     "pnp+photos-disk": {"features": "disk+lightglue", "accept_inliers": 50, "pnp_iterations": 3,
                         "pnp_pool_rounds": 1, "photos": 3, "photo_features": None, "photo_guided_ratio": 0.9},
     "icomma": {"refine": "icomma"}, "none": {"refine": "none"}, "coarse": {"refine": "none", "filter": False},

@@ -9,7 +9,7 @@ a query's entry of the batch logs :class:`QueryLog`; sequences: :class:`Tracker`
 ``sgloc_colmap.localize_sfm`` is the hloc-shaped entry point.
 """
 
-from .config import PRESETS, REFINE_MODES, IcommaConf, LocalizerConf, make_conf
+from .config import PHOTOS_PRESET, PRESETS, REFINE_MODES, IcommaConf, LocalizerConf, make_conf
 from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
 from .icomma import IcommaResult, refine_icomma
@@ -20,7 +20,7 @@ from .records import Localization, PoseCandidate, QueryLog
 from .tracker import TrackConf, TrackedLocalization, Tracker, make_track_conf
 
 __all__ = ["Frame", "IcommaConf", "IcommaResult", "Localization", "Localizer", "LocalizerConf", "PhotoResult",
-           "PnPResult", "PoseCandidate", "QueryLog",
+           "PnPResult", "PoseCandidate", "QueryLog", "PHOTOS_PRESET",
            "PRESETS", "REFINE_MODES", "ReferencePhotos", "associate_points3D", "candidate_psnrs", "finish_with_photos",
            "keep_mask", "make_conf", "make_track_conf", "photo_correspondences", "refine_icomma", "refine_pnp",
            "TrackConf", "TrackedLocalization", "Tracker"]

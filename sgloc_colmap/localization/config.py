@@ -273,7 +273,9 @@ class LocalizerConf(RenamedFields):
 PRESETS: dict[str, dict[str, Any]] = {
     "pnp": {"refine": "pnp"},
     "pnp+icomma": {"refine": "pnp", "pnp": {"icomma_steps": 20}},
-    "pnp+photos": {"refine": "pnp", "photos": 3},
+    # the render rounds at 512 px: the finish re-estimates the pose at the query's own resolution, so the rounds
+    # only guide it there (docs/benchmarks.md, Localization suite: the same score at fewer pixels to render)
+    "pnp+photos": {"refine": "pnp", "photos": 3, "max_side": 512},
     # DISK + LightGlue against the renders and the photos (these through the source model as is: one triangulated
     # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at several times the
     # time; DISK's guided finish and its rounds keep the settings they were measured with (ratio 0.9; three rounds,
@@ -289,6 +291,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "track": {"refine": "pnp", "pnp": {"track_consistency_px": 1.0}},
 }
 DEFAULT_PRESET = "pnp"
+PHOTOS_PRESET = "pnp+photos"  # the mode to use where the map has its photos: `sgloc map` prepares for it too
 
 
 def make_conf(conf: LocalizerConf | str | dict[str, Any] | None = None, **overrides: Any) -> LocalizerConf:

@@ -142,26 +142,28 @@ class Localizer:
         """cam_from_world of the mapping images of the map's reference model, by image name."""
         return {im.name: im.cam_from_world() for im in self.map.reference.images.values() if im.has_pose}
 
-    def precompute_views(self) -> dict[str, Any]:
+    def precompute_views(self, max_sides: Sequence[int] = ()) -> dict[str, Any]:
         """Make the filter's and the first pnp round's render (:mod:`.views`) of every submap's pose for the camera
         of its mapping image in the source model (as a query taken with that camera sees it: undistorted, at the
-        working resolution), into the disk cache; ``MAP_DIR/cache/render_views/precomputed.json`` says how many and
-        how long it took to make them. Returns that record (``{"views", "rendered", "seconds"}``)."""
+        working resolution and at each of ``max_sides``, the working resolutions of other presets with this conf's
+        features and lifting), into the disk cache; ``MAP_DIR/cache/render_views/precomputed.json`` says how many
+        and how long it took to make them. Returns that record (``{"views", "rendered", "seconds"}``)."""
         start, before = time.perf_counter(), self.views.misses
         cameras = self.map_views.source_cameras or {}
         reference = {im.name: self.map.reference.cameras[im.camera_id] for im in self.map.reference.images.values()}
-        working: dict[str, tuple[pycolmap.Camera, pycolmap.Camera]] = {}
-        submaps = self.submaps
-        for submap in submaps:
+        working: dict[tuple[str, int | None], tuple[pycolmap.Camera, pycolmap.Camera]] = {}
+        made: set[tuple[int, str, bool]] = set()
+        for submap in self.submaps:
             camera = cameras.get(submap.image_name) or reference[submap.image_name]
-            key = str(camera)
-            if key not in working:  # the query's path: undistorted, at the working and the filter's resolution
-                frame = Frame.from_query(np.zeros((camera.height, camera.width, 3), np.float32), camera,
-                                         self.max_side)
-                working[key] = frame.camera, frame.scaled(self.conf.filter.max_side).camera
-            self.views.get(submap.cam_from_world, working[key][0])
-            self.views.get(submap.cam_from_world, working[key][1], matching=False)
-        record = {"views": 2 * len(submaps), "rendered": self.views.misses - before,
+            for side in (self.max_side, *max_sides):
+                key = (str(camera), side)
+                if key not in working:  # the query's path: undistorted, at the working and the filter's resolution
+                    frame = Frame.from_query(np.zeros((camera.height, camera.width, 3), np.float32), camera, side)
+                    working[key] = frame.camera, frame.scaled(self.conf.filter.max_side).camera
+                for view_camera, matching in zip(working[key], (True, False)):
+                    self.views.get(submap.cam_from_world, view_camera, matching=matching)
+                    made.add((int(submap.id), str(view_camera), matching))
+        record = {"views": len(made), "rendered": self.views.misses - before,
                   "seconds": round(time.perf_counter() - start, 2)}
         logger.info(f"render views: {record['rendered']} of {record['views']} made in {record['seconds']:.0f} s")
         return self._record(self.views.cache_dir, record, record["rendered"] == 0)
