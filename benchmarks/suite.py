@@ -358,7 +358,8 @@ class Suite:
         preset, overrides = parse_variant(mode)
         if overrides:  # what `sgloc map` makes for the default conf, made for the variant's before it is timed
             localizer = Localizer(map_dir, variant_conf(mode))
-            localizer.precompute_views(), localizer.precompute_photo_features()
+            localizer.precompute_views()
+            localizer.precompute_photo_features()
         result = localize.run_sgloc(prepared, preset, out, project.queries, project.list_test, self.args.topk,
                                     self.args.threads, overrides=overrides)
         row = Row(split.scene, split.name, mode, seed, result["metrics"]["per_image"], result["stages"]["total"],

@@ -118,8 +118,7 @@ def main(
         # cameras, at the default preset's working resolution and at pnp+photos' (the mode to use), the mapping
         # photos' features (those already on disk are kept)
         localizer = Localizer(out)
-        finish_side = make_localizer_conf(PHOTOS_PRESET).max_side
-        views = localizer.precompute_views(max_sides=[finish_side] if finish_side else [])
+        views = localizer.precompute_views(max_sides=[make_localizer_conf(PHOTOS_PRESET).max_side])
         lap("submap renders")
         photo_features = localizer.precompute_photo_features()
         lap("photo finish reference")

@@ -142,12 +142,13 @@ class Localizer:
         """cam_from_world of the mapping images of the map's reference model, by image name."""
         return {im.name: im.cam_from_world() for im in self.map.reference.images.values() if im.has_pose}
 
-    def precompute_views(self, max_sides: Sequence[int] = ()) -> dict[str, Any]:
+    def precompute_views(self, max_sides: Sequence[int | None] = ()) -> dict[str, Any]:
         """Make the filter's and the first pnp round's render (:mod:`.views`) of every submap's pose for the camera
         of its mapping image in the source model (as a query taken with that camera sees it: undistorted, at the
         working resolution and at each of ``max_sides``, the working resolutions of other presets with this conf's
-        features and lifting), into the disk cache; ``MAP_DIR/cache/render_views/precomputed.json`` says how many
-        and how long it took to make them. Returns that record (``{"views", "rendered", "seconds"}``)."""
+        features and lifting; None: the query's own), into the disk cache;
+        ``MAP_DIR/cache/render_views/precomputed.json`` says how many and how long it took to make them. Returns
+        that record (``{"views", "rendered", "seconds"}``)."""
         start, before = time.perf_counter(), self.views.misses
         cameras = self.map_views.source_cameras or {}
         reference = {im.name: self.map.reference.cameras[im.camera_id] for im in self.map.reference.images.values()}
