@@ -17,7 +17,8 @@ frames evenly spaced over 400-495 queried against every one of them. Per N, in o
 Prints the build table (seconds per stage, sgloc's total over hloc's) and the query table (s/query against the
 number of references), and with ``--plot`` draws both. Everything is cached under ``--work-dir``; a stage's seconds
 are stored when it runs (``WORK/N/seconds.json``) and shown from there, marked ``(cached)``, when a rerun finds its
-output, as are sgloc's query rows read back from the logs of a complete results file (hloc's queries run anew).
+output, as are sgloc's query rows read back from the logs of a complete results file named by the preset's
+resolved conf (hloc's queries run anew).
 Timings mean something only on an otherwise idle machine, as ratios within one run.
 """
 
@@ -31,10 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks import localize
+from benchmarks import localize, suite
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import build_map, logger
 from sgloc_colmap.io import load_reconstruction, read_logs
+from sgloc_colmap.localization import make_conf
 
 REDKITCHEN = localize.DATASETS_DIR / "7scenes_redkitchen"
 MODES = ("pnp", "pnp+photos")
@@ -97,7 +99,8 @@ def measure(frames: int, args: argparse.Namespace) -> dict[str, Any]:
     row: dict[str, Any] = {"frames": frames, "submaps": len(json.loads((map_dir / steps.SUBMAPS_DONE).read_text())
                                                         ["submaps"]), "queries": {}}
     for mode in MODES:
-        results = work / f"results_{mode}.txt"
+        # named by the preset's resolved conf: a changed preset queries anew rather than reading stale rows back
+        results = work / f"results_{mode}-{suite.cache_key(make_conf(mode), '')}.txt"
         cached = steps.is_complete(results, project.queries)
         steps.localize(map_dir, project.queries, REDKITCHEN, results, conf={"preset": mode})
         row["queries"][f"sgloc {mode}"] = {**query_row(results, project.gt, project.list_test), "cached": cached}
