@@ -418,7 +418,9 @@ class Suite:
                     row = self.guard(result, split, anchor, lambda: self.anchor_row(split, anchor))
                     result.rows += [row] if row is not None else []
                 # the scene so far after each split: a run of hours shows its rows as they come
-                print_scene(scene, [r for r in result.rows if r.scene == scene], self.args.modes, self.args.anchors)
+                so_far = [r for r in result.rows if r.scene == scene]
+                if so_far:  # (--cached-only with nothing cached: no empty table)
+                    print_scene(scene, so_far, self.args.modes, self.args.anchors)
         return result
 
     def guard(self, result: SuiteResult, split: Split, what: str, job: Any) -> Any:

@@ -12,9 +12,9 @@ interrupted run continues where it stopped, and a stage whose files are damaged 
 ``map.json``) is made again. One build at a time writes a map directory (``MAP_DIR/.lock``). It ends with the seconds
 of each stage.
 
-A map of at most the localizer's default ``topk`` submaps trains no retrieval model: the localizer makes every
-submap a candidate there, so no ranking could change its poses (``--train-retrieval`` trains one anyway, for a
-smaller ``topk`` or ``sgloc pairs``).
+A map of at most the localizer's default ``every_submap_limit`` submaps (twice its ``topk``) trains no retrieval
+model: the localizer makes every submap a candidate there, ranked by the PSNR filter from the renders this command
+makes (``--train-retrieval`` trains one anyway, for a localizer that ranks by retrieval or for ``sgloc pairs``).
 """
 
 from __future__ import annotations
@@ -104,10 +104,10 @@ def main(
         num_submaps = len(load_submaps(out) if keep_submaps else build_submaps(out, submap_conf))
         lap("submaps")
         retrieval_info = None
-        topk = LocalizerConf().topk
-        if train_retrieval_model is None and num_submaps <= topk:
-            logger.info(f"{num_submaps} submaps, at most the localizer's topk ({topk}): every one is a candidate, "
-                        "no retrieval model to train (--train-retrieval trains one)")
+        limit = LocalizerConf().every_submap_limit
+        if train_retrieval_model is None and num_submaps <= limit:
+            logger.info(f"{num_submaps} submaps, at most the localizer's every_submap_limit ({limit}): every one is "
+                        "a candidate, no retrieval model to train (--train-retrieval trains one)")
         elif train_retrieval_model is not False:
             if keep_submaps and intact(out, RETRIEVAL_DIR, RETRIEVAL_INFO):
                 logger.info("the retrieval model exists: nothing left to do")
@@ -154,8 +154,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="stop after the submaps (no semantic retrieval model: retrieval ranks by global "
                           "features)")
     training.add_argument("--train-retrieval", action="store_true",
-                          help="train the retrieval model also on a map of at most the localizer's default topk "
-                          "submaps (where the localizer takes every submap)")
+                          help="train the retrieval model also on a map of at most the localizer's default "
+                          "every_submap_limit submaps (where the localizer takes every submap)")
 
 
 def run_from_args(args: argparse.Namespace) -> dict[str, Any]:

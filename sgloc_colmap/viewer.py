@@ -371,8 +371,9 @@ class Viewer:
                                           dimensions=(submap.side,) * 3, position=submap.center, wireframe=True)
             self.layer_toggle("submaps", "/submaps")
             self.notes.append(f"{len(submaps)} submaps")
-            # a map of at most topk submaps needs none: the localizer takes every one
-            if len(submaps) > LocalizerConf().topk and not (self.map.path / "retrieval" / "retrieval.json").is_file():
+            # a map of at most every_submap_limit submaps needs none: the localizer takes every one
+            trained = (self.map.path / "retrieval" / "retrieval.json").is_file()
+            if len(submaps) > LocalizerConf().every_submap_limit and not trained:
                 self.notes.append("no semantic retrieval model: run `sgloc map` (localize with --retrieval pairs)")
 
     def add_queries(self) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -207,3 +208,14 @@ def test_the_tables_print_from_rows_of_several_builds_and_splits(capsys: pytest.
     score_line = next(line for line in out.splitlines() if line.startswith("| pnp |"))
     assert "castle: hloc-sift" in score_line and "| 2 |" in score_line and "nan" not in score_line
     assert "FAILED: castle query-odd hloc-sift-dense" in out
+
+
+def test_cached_only_on_an_empty_work_dir_computes_nothing_and_prints_no_scene_table(tmp_path: Path):
+    hloc_or_skip()
+    shared_dataset("herzjesu_p8")
+    run = subprocess.run([sys.executable, "-m", "benchmarks.localize", "--suite", "--cached-only", "--scenes",
+                          "herzjesu", "--builds", "1", "--modes", "pnp", "--anchors", "hloc-sift", "--work-dir",
+                          str(tmp_path)], cwd=suite.ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "herzjesu (splits" not in run.stdout and "Suite score" in run.stdout
+    assert not list(tmp_path.rglob("row.json")) and not list(tmp_path.rglob("sfm"))

@@ -130,7 +130,7 @@ def test_the_submaps_views_are_made_at_other_working_resolutions_too(built: tupl
     assert small.precompute_views() == record and small.views.misses == 0
 
 
-def test_a_map_of_at_most_topk_submaps_trains_no_model_and_localizes_from_every_submap(
+def test_a_map_of_few_submaps_trains_no_model_and_localizes_from_every_submap(
         built: tuple[Path, dict], mapping_project: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         caplog: pytest.LogCaptureFixture) -> None:
     out = tmp_path / "map"
@@ -140,7 +140,8 @@ def test_a_map_of_at_most_topk_submaps_trains_no_model_and_localizes_from_every_
     result = build_map.main(mapping_project["colmap"], mapping_project["images"], out, resume=True)
     assert result["retrieval"] is None and not (out / "retrieval").exists()
     localizer = Localizer(out)
-    assert localizer.takes_every_submap and len(localizer.submaps) == result["num_submaps"] <= localizer.conf.topk
+    assert localizer.takes_every_submap
+    assert len(localizer.submaps) == result["num_submaps"] <= localizer.conf.every_submap_limit
     name = built[1]["map"]["images"]["train"][0]
     image = load_reconstruction(mapping_project["colmap"]).find_image_with_name(name)
     pixels, camera = load_image(Path(mapping_project["images"]) / name, image.camera)
@@ -160,6 +161,8 @@ def test_a_map_of_at_most_topk_submaps_trains_no_model_and_localizes_from_every_
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING and "retrieval model" in r.getMessage()]
     logs = read_logs(tmp_path / "results.txt")["loc"][name]
     assert logs["retrieval"]["method"] == EVERY_SUBMAP and logs["db"]  # the mapping views nearest the candidates
-    # a smaller topk than the submaps ranks them again (global features, as there is no model)
-    ranked = Localizer(out, {"topk": 1}).localize(pixels, camera)
+    # more submaps than every_submap_limit (here topk itself) ranks them again (global features: no model)
+    ranked = Localizer(out, {"topk": 1, "every_submap_up_to": 0}).localize(pixels, camera)
     assert ranked.retrieval["method"] == "global" and len(ranked.candidates) == 1
+    # up to twice topk by default: every submap
+    assert Localizer(out, {"topk": max(1, -(-len(localizer.submaps) // 2))}).takes_every_submap

@@ -52,7 +52,8 @@ def test_localizer_presets_match_by_sift_or_by_disk():
 # Every field of the flat LocalizerConf that the sections replaced, at its default, and each preset's flat fields:
 # each preset must resolve to exactly these values, field by field.
 FLAT_DEFAULTS = {
-    "refine": "pnp", "topk": 10, "retrieval_method": "semantic", "features": "sift", "match_max_side": None,
+    "refine": "pnp", "topk": 10, "every_submap_up_to": None, "retrieval_method": "semantic", "features": "sift",
+    "match_max_side": None,
     "max_side": None, "filter": True, "filter_max_side": 128, "min_psnr": 10.0, "psnr_margin": 3.0,
     "refine_dropped": True, "max_refine": 5, "accept_inliers": 20, "accept_psnr_gain": 0.0, "min_inliers": 12,
     "pnp_iterations": 4, "pnp_pool_rounds": 2, "pnp_max_error": 3.0, "max_match_rounds": 2, "pnp_track": True,
@@ -172,6 +173,7 @@ def test_component_registries_name_the_closest_preset_and_option():
     (lambda: localizer_conf(["pnp"]), "a preset name, a dict of fields or a LocalizerConf"),
     (lambda: localizer_conf({"render": {"near_fraction": 1.0}}), r"render.near_fraction must be in \[0, 1\)"),
     (lambda: localizer_conf({"pnp": {"pool_rounds": 0}}), "pnp.iterations and pnp.pool_rounds must be >= 1"),
+    (lambda: localizer_conf({"every_submap_up_to": -1}), "every_submap_up_to must be >= 0 or None"),
     (lambda: mapping_conf("cpu", iterations=2.5), "'iterations' expects int"),
     (lambda: mapping_conf("cpu", densify_until_fraction=1.5), "fractions of the run must be in \\[0, 1\\]"),
     (lambda: mapping_conf("cpu", densify_every_iterations=0), "periods in iterations must be >= 1"),
@@ -184,6 +186,12 @@ def test_component_registries_name_the_closest_preset_and_option():
 def test_wrong_types_ranges_and_presets_are_one_input_error(build, message):
     with pytest.raises(InputError, match=message):
         build()
+
+
+def test_every_submap_is_a_candidate_up_to_twice_topk_and_never_fewer_than_topk():
+    assert localizer_conf({"topk": 10}).every_submap_limit == 20
+    assert localizer_conf({"topk": 10, "every_submap_up_to": 0}).every_submap_limit == 10
+    assert localizer_conf({"topk": 10, "every_submap_up_to": 35}).every_submap_limit == 35
 
 
 def test_a_float_field_takes_an_int_and_nothing_else_changes_type():

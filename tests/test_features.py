@@ -18,6 +18,7 @@ from sgloc_colmap.features import (
     clear_cache,
     confs,
     extract,
+    extractor_version,
     extractors,
     match,
     match_features,
@@ -148,13 +149,19 @@ def test_missing_weights_give_clear_errors(monkeypatch, tmp_path):
 
 
 def test_weights_dir_override_is_used(monkeypatch, tmp_path):
-    (tmp_path / "disk-depth-save.pth").symlink_to(weights.weight_path("disk-depth-save.pth"))
-    installed = weights.weights_version()
+    disk = ("disk-depth-save.pth",)
+    (tmp_path / disk[0]).symlink_to(weights.weight_path(disk[0]))
+    installed = weights.weights_version(disk)
     monkeypatch.setenv(weights.WEIGHTS_ENV_VAR, str(tmp_path))
-    assert weights.weight_path("disk-depth-save.pth") == tmp_path / "disk-depth-save.pth"
+    assert weights.weight_path(disk[0]) == tmp_path / disk[0]
     DiskExtractor(DiskExtractor.defaults)
-    # other weight files, another version (features cached on disk are keyed by it)
-    assert weights.weights_version() != installed and weights.weights_version() == weights.weights_version()
+    # features cached on disk are keyed by the weights' content: the same file elsewhere (or reinstalled, with
+    # another time) keeps the version, other content under that name changes it
+    assert weights.weights_version(disk) == installed == extractor_version("disk+lightglue")
+    (tmp_path / disk[0]).unlink()
+    (tmp_path / disk[0]).write_bytes(b"other weights")
+    assert weights.weights_version(disk) != installed
+    assert extractor_version("sift") == weights.weights_version(()) == "none"
     monkeypatch.delenv(weights.WEIGHTS_ENV_VAR)
     monkeypatch.setattr(weights, "find_spec", lambda name: None)
     assert weights.weights_version() == "none"

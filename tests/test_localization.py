@@ -429,7 +429,7 @@ def test_photo_finish_reestimates_the_pose_from_the_mapping_photos(room_map, spl
         os.utime(photo, ns=(photo.stat().st_atime_ns, photo.stat().st_mtime_ns + 10**9))
         ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
             first, "disk+lightglue", 0.1)
-        patch.setattr(photos_module, "weights_version", lambda: "another release")
+        patch.setattr(photos_module, "extractor_version", lambda conf: "another release")
         ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(
             first, "disk+lightglue", 0.1)
         ReferencePhotos(pycolmap.Reconstruction(str(model_dir)), images, cache_dir=cache).features(

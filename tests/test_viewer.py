@@ -150,8 +150,9 @@ def free_port() -> int:
 def test_asks_for_a_retrieval_model_only_where_the_localizer_ranks_submaps(scene, caplog, monkeypatch,
                                                                           more_than_topk):
     num_submaps = len(load_submaps(scene["map"]))
-    topk = num_submaps - 1 if more_than_topk else num_submaps  # the localizer takes every submap up to topk
-    monkeypatch.setattr(viewer, "LocalizerConf", lambda: SimpleNamespace(topk=topk))
+    # the localizer takes every submap up to its every_submap_limit
+    limit = num_submaps - 1 if more_than_topk else num_submaps
+    monkeypatch.setattr(viewer, "LocalizerConf", lambda: SimpleNamespace(every_submap_limit=limit))
     server = serve(scene["map"], port=0)
     server.stop()
     assert f"{num_submaps} submaps" in caplog.text

@@ -19,6 +19,7 @@ import torch
 
 from .. import logger
 from .conf import DEFAULT_CONF, EXTRACTORS, MATCHERS, resolve_conf
+from .weights import weights_version
 
 Conf = str | Mapping[str, Any] | None
 Image = np.ndarray | torch.Tensor
@@ -123,6 +124,13 @@ def _model(kind: str, name: str, params: str, device: str) -> Any:
 def clear_cache() -> None:
     """Drop the cached networks (frees their memory; the next call reloads the weights)."""
     _model.cache_clear()
+
+
+def extractor_version(conf: Conf = DEFAULT_CONF) -> str:
+    """:func:`~.weights.weights_version` of the weight files that ``conf``'s extractor loads (``"none"`` for
+    SIFT): the key of features extracted with ``conf`` and cached on disk."""
+    section = resolve_conf(conf)["extractor"]
+    return weights_version(EXTRACTORS[section["name"]].weight_files(section))
 
 
 def _load(kind: str, section: Mapping[str, Any], device: torch.device) -> Any:

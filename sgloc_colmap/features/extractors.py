@@ -58,11 +58,16 @@ class DiskExtractor(nn.Module):
 
     defaults: dict[str, Any] = {"max_keypoints": 2048, "nms_window_size": 5, "detection_threshold": 0.0}
 
+    @staticmethod
+    def weight_files(conf: dict[str, Any]) -> tuple[str, ...]:
+        """The weight files that the extractor of ``conf`` loads."""
+        return ("disk-depth-save.pth",)
+
     def __init__(self, conf: dict[str, Any]) -> None:
         super().__init__()
         self.conf = conf
         self.net = KF.DISK()
-        self.net.load_state_dict(load_weights("disk-depth-save.pth")["extractor"], strict=True)
+        self.net.load_state_dict(load_weights(self.weight_files(conf)[0])["extractor"], strict=True)
         self.eval()
 
     def dense(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -114,6 +119,10 @@ class AlikedExtractor(nn.Module):
         "nms_radius": 2,
     }
 
+    @staticmethod
+    def weight_files(conf: dict[str, Any]) -> tuple[str, ...]:
+        return (f"{conf['model_name']}.pth",)
+
     def __init__(self, conf: dict[str, Any]) -> None:
         super().__init__()
         n = conf["max_keypoints"]
@@ -123,7 +132,7 @@ class AlikedExtractor(nn.Module):
             detection_threshold=conf["detection_threshold"],
             nms_radius=conf["nms_radius"],
         )
-        self.net.load_state_dict(load_weights(f"{conf['model_name']}.pth"), strict=True)
+        self.net.load_state_dict(load_weights(self.weight_files(conf)[0]), strict=True)
         self.eval()
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -27,6 +27,10 @@ class SiftExtractor:
         "sigma": 1.6,
     }
 
+    @staticmethod
+    def weight_files(conf: dict[str, Any]) -> tuple[str, ...]:
+        return ()
+
     def __init__(self, conf: dict[str, Any]) -> None:
         self.conf = conf
         n = conf["max_keypoints"]

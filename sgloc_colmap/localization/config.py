@@ -176,9 +176,12 @@ class LocalizerConf(RenamedFields):
     """Everything the :class:`.Localizer` does; pixels are of the working resolution unless said otherwise."""
 
     refine: str = doc_field("pnp", "pnp | icomma | none (none: the coarse pose of the best filtered candidate).")
-    topk: int = doc_field(10, "coarse candidates (semantic retrieval's top k, or the first k of a pairs file); a "
-                          "map of at most this many submaps makes every one a candidate, unranked, when the filter "
-                          "is on (it orders them), and its build trains no retrieval model.")
+    topk: int = doc_field(10, "coarse candidates (semantic retrieval's top k, or the first k of a pairs file).")
+    every_submap_up_to: int | None = doc_field(None, "a map of at most this many submaps (None: twice topk; never "
+                                               "fewer than topk) makes every one a candidate, unranked, when the "
+                                               "filter is on (it orders them from the renders sgloc map made), and "
+                                               "its build trains no retrieval model: on a map this small describing "
+                                               "the query for retrieval costs more than it saves.")
     retrieval_method: str = doc_field("semantic", "SemanticRetriever method (semantic | global).")
     features: str | dict = doc_field("sift", "sgloc_colmap.features preset or conf of the query <-> render "
                                      "matching.")
@@ -235,6 +238,11 @@ class LocalizerConf(RenamedFields):
         return conf
 
     @property
+    def every_submap_limit(self) -> int:
+        """The most submaps a map may have for every one to be a candidate (see ``every_submap_up_to``)."""
+        return max(self.topk, 2 * self.topk if self.every_submap_up_to is None else self.every_submap_up_to)
+
+    @property
     def finish_features(self) -> str | dict[str, Any]:
         """The feature conf of the photo finish: ``finish.features``, else ``features``."""
         return self.features if self.finish.features is None else self.finish.features
@@ -246,6 +254,8 @@ class LocalizerConf(RenamedFields):
             raise InputError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
         if min(self.topk, self.candidates.max_refine, pnp.iterations, pnp.pool_rounds) < 1:
             raise InputError("topk, candidates.max_refine, pnp.iterations and pnp.pool_rounds must be >= 1")
+        if self.every_submap_up_to is not None and self.every_submap_up_to < 0:
+            raise InputError(f"every_submap_up_to must be >= 0 or None, got {self.every_submap_up_to}")
         if self.photos < 0 or finish.retrieved < 0:
             raise InputError(f"photos and finish.retrieved must be >= 0, got {self.photos}, {finish.retrieved}")
         if not 0.0 <= self.render.near_fraction < 1.0:

@@ -1,7 +1,7 @@
 """The :class:`Localizer`: a query image and its intrinsics in, a 6-DoF pose out.
 
-Stages: coarse candidates (semantic retrieval of submaps, every submap where there are at most ``topk`` of them, or
-poses given by the caller) -> candidate filter
+Stages: coarse candidates (semantic retrieval of submaps, every submap on a map of at most
+``conf.every_submap_limit`` of them, or poses given by the caller) -> candidate filter
 (renders at low resolution compared by PSNR, :mod:`.filtering`) -> refinement of the best kept candidates
 (``pnp`` / ``icomma`` / ``none``) -> choice of the refined pose whose render agrees best with the query (PnP
 inliers for ``pnp``, then PSNR; PSNR for ``icomma`` and ``none``) -> with ``conf.photos``, the photo finish of the
@@ -216,9 +216,9 @@ class Localizer:
 
     @property
     def takes_every_submap(self) -> bool:
-        """Whether every submap is a candidate: a map of at most ``topk`` submaps whose candidates the PSNR filter
-        orders, where no ranking could change which are refined or in which order (retrieval is skipped)."""
-        return self.conf.filter.enabled and len(self.submaps) <= self.conf.topk
+        """Whether every submap is a candidate (retrieval is skipped): a map of at most ``every_submap_limit``
+        submaps, whose candidates the PSNR filter orders from renders made once."""
+        return self.conf.filter.enabled and len(self.submaps) <= self.conf.every_submap_limit
 
     # --- the stages -------------------------------------------------------------------------------------------
     def every_submap(self) -> tuple[list[PoseCandidate], dict]:

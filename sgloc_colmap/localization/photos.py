@@ -55,7 +55,7 @@ from scipy.spatial import cKDTree
 
 from .. import logger
 from ..errors import InputError
-from ..features import Features, extract, match_features, resolve_conf, weights_version
+from ..features import Features, extract, extractor_version, match_features, resolve_conf
 from ..features.triangulation import main as triangulate
 from ..io import (
     atomic_write,
@@ -268,7 +268,7 @@ class ReferencePhotos:
         version = ""
         if cached is not None and path.is_file():
             stat = path.stat()  # a replaced photo has another size or time
-            version = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, weights_version()])
+            version = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, extractor_version(conf)])
             arrays = read_entry(cached, version)
             if arrays is not None:
                 return Features.from_arrays(arrays)

@@ -27,7 +27,7 @@ import numpy as np
 import pycolmap
 
 from .. import logger
-from ..features import Features, extract, weights_version
+from ..features import Features, extract, extractor_version
 from ..io import intrinsics_matrix, read_entry, write_entry
 from ..mapping import SplatMap
 from ..mapping.splat_map import SPLATS
@@ -108,7 +108,7 @@ class ViewCache:
         splats = None if splat_map.path is None else Path(splat_map.path) / SPLATS
         stat = splats.stat() if splats is not None and splats.is_file() else None
         self.version = json.dumps([None if stat is None else [stat.st_size, stat.st_mtime_ns], len(splat_map),
-                                   splat_map.rasterize_mode, weights_version()])
+                                   splat_map.rasterize_mode, extractor_version(conf.feature_conf)])
 
     def key(self, cam_from_world: np.ndarray, camera: pycolmap.Camera, matching: bool) -> str:
         conf = self.conf

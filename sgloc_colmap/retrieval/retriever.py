@@ -34,8 +34,9 @@ from .storage import INFO, RETRIEVAL_DIR, GlobalIndex, RetrievalModel, read_mode
 from .train import RETRIEVAL_FILES, segmenter_conf
 
 METHODS = ("semantic", "global")
-NO_MODEL = ("the map has no trained retrieval model (train it with train_retrieval or `sgloc map`; a map of at "
-            "most topk submaps needs one only for a smaller topk: `sgloc map --resume --train-retrieval`)")
+NO_MODEL = ("the map has no trained retrieval model (train it with train_retrieval or `sgloc map`; a map small "
+            "enough for the localizer to take every submap needs one only for a localizer that ranks them: "
+            "`sgloc map --resume --train-retrieval`)")
 STALE_MODEL = "the retrieval model was trained on other submaps (retrain it with train_retrieval)"
 
 
