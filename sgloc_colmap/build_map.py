@@ -65,7 +65,8 @@ def main(
         colmap ... overwrite: as :func:`sgloc_colmap.mapping.main` (``mapping_overrides`` too).
         submaps: :class:`sgloc_colmap.submaps.SubmapConf` fields; retrieval: ``RetrievalConf`` fields.
         train_retrieval_model: False stops after the submaps (retrieval then ranks by global features); None
-            trains the model where the map has more submaps than the localizer's default ``topk``; True always.
+            trains the model where the map has more submaps than the localizer's default ``every_submap_limit``;
+            True always.
     Returns:
         {"map": map.json contents, "num_submaps": int, "retrieval": retrieval.json contents or None,
         "views", "photo_features": the records of what was precomputed for the localizer, "seconds": {stage: s},
