@@ -36,7 +36,7 @@ from .io import (
     write_poses,
 )
 from .localization import Frame, Localization, Localizer, LocalizerConf
-from .localization.photos import associate_points3D
+from .localization.photos import ObservedPoints
 from .localization.records import PoseCandidate, QueryLog
 from .localization.structure import StructureLocalizer, StructurePose, inliers_under
 from .mapping.splat_map import MAP_JSON, REFERENCE, read_map_info
@@ -79,6 +79,7 @@ class Setup:
     pairs: dict[str, list[str]] | None
     image_dir: Path | None
     ransac_thresh: float
+    _observed: dict[int, ObservedPoints] = dataclasses.field(default_factory=dict, init=False, repr=False)
 
     @functools.cached_property
     def image_ids(self) -> dict[str, int]:
@@ -102,6 +103,12 @@ class Setup:
             logger.warning(f"the map's 2D-3D matches are not logged in hloc's keys ({e})")
             return None
         return loaded if loaded.num_points3D() else None
+
+    def observations(self, image_id: int) -> ObservedPoints:
+        """The points model's observations in an image, indexed at the first query that logs against it."""
+        if image_id not in self._observed:
+            self._observed[image_id] = ObservedPoints(self.points_model.images[image_id])
+        return self._observed[image_id]
 
 
 @dataclass(frozen=True)
@@ -345,7 +352,7 @@ def map_matches(setup: Setup, out: Localization, image: np.ndarray, camera: pyco
         if not len(front):
             continue
         projected = np.asarray(model.cameras[db_image.camera_id].img_from_cam(in_camera[front]), np.float64)
-        point_ids = associate_points3D(projected.reshape(-1, 2), db_image, ASSOCIATION_PX)
+        point_ids = setup.observations(image_id).associate(projected.reshape(-1, 2), ASSOCIATION_PX)
         for k, point_id in zip(front.tolist(), point_ids.tolist()):
             if point_id == -1:
                 continue

@@ -12,7 +12,7 @@ interrupted run continues where it stopped, and a stage whose files are damaged 
 ``map.json``) is made again. One build at a time writes a map directory (``MAP_DIR/.lock``). It ends with the seconds
 of each stage.
 
-A map of at most the localizer's default ``every_submap_limit`` submaps (twice its ``topk``) trains no retrieval
+A map of at most the localizer's default ``every_submap_limit`` submaps (three times its ``topk``) trains no retrieval
 model: the localizer makes every submap a candidate there, ranked by the PSNR filter from the renders this command
 makes (``--train-retrieval`` trains one anyway, for a localizer that ranks by retrieval or for ``sgloc pairs``).
 """

@@ -1,15 +1,17 @@
 """End-to-end demo on a generated scene: no data to download, nothing outside this repository.
 
 Generates the synthetic room (7-Scenes layout: 3 training and 1 test sequence of 50 frames at 320x240), converts
-it into a COLMAP model with depth-backprojected points, maps it (preset "cpu", every 3rd training frame, 1000
-iterations), builds submaps, the semantic retrieval model and what ``sgloc map`` precomputes for the localizer
-(the submaps' renders; the photo finish's triangulation of the source poses and its photos' features), localizes 5
+it into a COLMAP model with depth-backprojected points, runs ``sgloc map`` on it (:func:`sgloc_colmap.build_map.main`:
+preset "cpu", every 3rd training frame, 1000 iterations; splats, submaps, the semantic retrieval model where the
+map has more submaps than the localizer's ``every_submap_limit``, the submaps' renders, the photo finish's
+triangulation of the source poses and its photos' features; ``--train-retrieval`` trains the model always), localizes 5
 evenly spaced test frames (``--queries``) with each localizer preset of ``--modes`` (default: the coarse pose for
 reference, ``pnp`` and ``pnp+photos``, the modes to use; ``pnp+icomma`` and ``icomma`` on request), evaluates them,
 prints a table and writes a visual report (``report/panels.png``, ``report/error_cdf.png``,
 ``report/trajectory.png``) into the output folder, the panels at the recommended mode's poses.
 
-Every step is skipped when its output exists, so a second run only redoes what is missing.
+Every step is skipped when its output exists (the map's stages as ``sgloc map --resume`` skips them), so a second
+run only redoes what is missing.
 """
 
 from __future__ import annotations
@@ -48,6 +50,14 @@ class Steps:
         start = time.perf_counter()
         result = fn(*args, **kwargs)
         self.seconds[name] = time.perf_counter() - start
+        return result
+
+    def staged(self, name: str, fn: Callable[..., dict[str, Any]], *args: Any, **kwargs: Any) -> dict[str, Any]:
+        """Run a step that resumes by itself and returns ``{"seconds": {stage: s}}``: its stages' seconds are kept
+        (``name: stage``; 0 for a stage kept from a run before) in place of their sum."""
+        result = self(name, None, fn, *args, **kwargs)
+        del self.seconds[name]
+        self.seconds.update({f"{name}: {stage}": seconds for stage, seconds in result["seconds"].items()})
         return result
 
 
@@ -123,25 +133,24 @@ def recommended_mode(modes: tuple[str, ...]) -> str:
 
 
 def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1000, every: int = 3,
-         modes: tuple[str, ...] = DEFAULT_MODES, topk: int | None = None) -> dict[str, Any]:
+         modes: tuple[str, ...] = DEFAULT_MODES, topk: int | None = None,
+         train_retrieval_model: bool | None = None) -> dict[str, Any]:
     """Run the whole pipeline on a generated scene under ``out_dir``.
 
     Args:
         num_queries: evenly spaced test frames to localize (of 50).
         iterations / every: mapping iterations, and map from every n-th training frame.
         modes: localizer presets to compare (of ``MODES``).
+        train_retrieval_model: as :func:`sgloc_colmap.build_map.main` (None: where the map has more submaps than
+            the localizer's default ``every_submap_limit``).
     Returns:
         {"seconds": {step: s}, "modes": {mode: {"metrics", "seconds_per_query", "stages"}}, "report": {name: path}}.
     """
     from data_tools import colmap_project, seven_scenes, synthetic_scene
 
-    from . import evaluate, localize_sfm, mapping
-    from .localization import Localizer
-    from .localization.localizer import PHOTOS_CACHE
-    from .localization.views import CACHE_DIR as VIEWS_CACHE
-    from .localization.views import PRECOMPUTED
-    from .retrieval import train_retrieval
-    from .submaps import build_submaps
+    from . import build_map, evaluate, localize_sfm
+    from .mapping.splat_map import MAP_JSON
+    from .mapping.trainer import CHECKPOINT
 
     out_dir = check_writable(Path(out_dir) / "demo.json", "demo output folder").parent
     step = Steps()
@@ -152,15 +161,11 @@ def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1
     problems = colmap_project.main(converted / "sfm", scene)
     if problems:
         raise RuntimeError(f"the converted demo project has problems: {problems}")
-    step("map (preset cpu)", map_dir / "map.json", mapping.main, converted / "sfm", scene, map_dir, preset="cpu",
-         iterations=iterations, every=every, seed=seed, overwrite=True)
-    step("submaps", map_dir / "submaps" / "submaps.json", build_submaps, map_dir)
-    step("semantic retrieval", map_dir / "retrieval" / "retrieval.json", train_retrieval, map_dir)
-    # as `sgloc map` ends: what the localizer would otherwise make at its first queries
-    step("submap renders for the localizer", map_dir / VIEWS_CACHE / PRECOMPUTED,
-         lambda: Localizer(map_dir).precompute_views())
-    step("the photo finish's reference (triangulation, photo features)", map_dir / PHOTOS_CACHE / PRECOMPUTED,
-         lambda: Localizer(map_dir).precompute_photo_features())
+    # a map begun before (its checkpoint, or done: map.json) resumes; anything else there is written over
+    resume = (map_dir / MAP_JSON).is_file() or (map_dir / CHECKPOINT).is_file()
+    step.staged("sgloc map", build_map.main, converted / "sfm", scene, map_dir, preset="cpu", iterations=iterations,
+                every=every, seed=seed, resume=resume, overwrite=not resume,
+                train_retrieval_model=train_retrieval_model)
     queries, names = query_subset(converted / "queries_with_intrinsics.txt", out_dir, num_queries)
     list_test = out_dir / f"list_test_{len(names)}.txt"
     list_test.write_text("\n".join(names))
@@ -203,10 +208,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="localizer presets to compare (icomma from the coarse pose is slow and converges only "
                         "from a few cm / degrees)")
     parser.add_argument("--topk", type=int, help="coarse candidates per query (default: the conf's)")
+    parser.add_argument("--train-retrieval", action="store_true",
+                        help="train the semantic retrieval model also where the map has at most the localizer's "
+                        "default every_submap_limit submaps (where the localizer takes every submap)")
 
 
 def run_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    return main(args.out_dir, args.seed, args.num_queries, args.iterations, args.every, tuple(args.modes), args.topk)
+    return main(args.out_dir, args.seed, args.num_queries, args.iterations, args.every, tuple(args.modes), args.topk,
+                True if args.train_retrieval else None)
 
 
 if __name__ == "__main__":

@@ -164,5 +164,5 @@ def test_a_map_of_few_submaps_trains_no_model_and_localizes_from_every_submap(
     # more submaps than every_submap_limit (here topk itself) ranks them again (global features: no model)
     ranked = Localizer(out, {"topk": 1, "every_submap_up_to": 0}).localize(pixels, camera)
     assert ranked.retrieval["method"] == "global" and len(ranked.candidates) == 1
-    # up to twice topk by default: every submap
-    assert Localizer(out, {"topk": max(1, -(-len(localizer.submaps) // 2))}).takes_every_submap
+    # up to three times topk by default: every submap
+    assert Localizer(out, {"topk": max(1, -(-len(localizer.submaps) // 3))}).takes_every_submap

@@ -43,7 +43,7 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     source model as is."""
     fast, disk = localizer_conf("pnp+photos"), localizer_conf("pnp+photos-disk")
     assert (fast.features, fast.finish_features, fast.pnp.iterations, fast.pnp.pool_rounds, fast.max_side,
-            fast.execution.num_threads) == ("sift", "sift-dense", 4, 2, 512, "auto")
+            fast.execution.num_threads) == ("sift", "sift-dense", 1, 1, 512, "auto")
     assert fast.finish.guided_ratio == 0.8 and disk.finish.guided_ratio == 0.9
     assert disk.features == disk.finish_features == "disk+lightglue" and disk.finish.features is None
     assert (disk.photos, disk.candidates.accept_inliers, disk.pnp.iterations, disk.pnp.pool_rounds) == (3, 50, 3, 1)
@@ -70,7 +70,8 @@ FLAT_DEFAULTS = {
     "backend": None, "num_threads": "auto",
 }
 FLAT_PRESETS = {
-    "pnp": {}, "pnp+icomma": {"pnp_icomma_steps": 20}, "pnp+photos": {"photos": 3, "max_side": 512},
+    "pnp": {}, "pnp+icomma": {"pnp_icomma_steps": 20}, "pnp+photos": {"photos": 3, "max_side": 512, "pnp_iterations": 1,
+                   "pnp_pool_rounds": 1},
     "pnp+photos-disk": {"features": "disk+lightglue", "accept_inliers": 50, "pnp_iterations": 3,
                         "pnp_pool_rounds": 1, "photos": 3, "photo_features": None, "photo_guided_ratio": 0.9},
     "icomma": {"refine": "icomma"}, "none": {"refine": "none"}, "coarse": {"refine": "none", "filter": False},
@@ -188,8 +189,8 @@ def test_wrong_types_ranges_and_presets_are_one_input_error(build, message):
         build()
 
 
-def test_every_submap_is_a_candidate_up_to_twice_topk_and_never_fewer_than_topk():
-    assert localizer_conf({"topk": 10}).every_submap_limit == 20
+def test_every_submap_is_a_candidate_up_to_three_times_topk_and_never_fewer_than_topk():
+    assert localizer_conf({"topk": 10}).every_submap_limit == 30
     assert localizer_conf({"topk": 10, "every_submap_up_to": 0}).every_submap_limit == 10
     assert localizer_conf({"topk": 10, "every_submap_up_to": 35}).every_submap_limit == 35
 

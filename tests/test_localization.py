@@ -618,7 +618,9 @@ def test_the_photo_finish_pools_the_last_render_rounds_inliers(room_map, splat_m
     model_dir, images = photo_model(splat_map, tmp_path)
     image, gt = query(splat_map, 2.5)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
-    conf = {"preset": "pnp+photos", "photos": 2, "finish": {"retrieved": 0, "features": PHOTO_FEATURES}}
+    # render rounds that pool (the preset's single matcher round has nothing to pool)
+    conf = {"preset": "pnp+photos", "photos": 2, "pnp": {"iterations": 4, "pool_rounds": 2},
+            "finish": {"retrieved": 0, "features": PHOTO_FEATURES}}
     refined = Localizer(room_map, {**conf, "photos": 0}).localize(image, camera(), coarse=coarse).best
     points2D, points3D = refined.inlier_matches
     assert 20 <= len(points2D) == len(points3D) < refined.num_inliers

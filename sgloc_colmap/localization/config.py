@@ -177,8 +177,8 @@ class LocalizerConf(RenamedFields):
 
     refine: str = doc_field("pnp", "pnp | icomma | none (none: the coarse pose of the best filtered candidate).")
     topk: int = doc_field(10, "coarse candidates (semantic retrieval's top k, or the first k of a pairs file).")
-    every_submap_up_to: int | None = doc_field(None, "a map of at most this many submaps (None: twice topk; never "
-                                               "fewer than topk) makes every one a candidate, unranked, when the "
+    every_submap_up_to: int | None = doc_field(None, "a map of at most this many submaps (None: three times topk; "
+                                               "never fewer than topk) makes every one a candidate, unranked, when the "
                                                "filter is on (it orders them from the renders sgloc map made), and "
                                                "its build trains no retrieval model: on a map this small describing "
                                                "the query for retrieval costs more than it saves.")
@@ -240,7 +240,7 @@ class LocalizerConf(RenamedFields):
     @property
     def every_submap_limit(self) -> int:
         """The most submaps a map may have for every one to be a candidate (see ``every_submap_up_to``)."""
-        return max(self.topk, 2 * self.topk if self.every_submap_up_to is None else self.every_submap_up_to)
+        return max(self.topk, 3 * self.topk if self.every_submap_up_to is None else self.every_submap_up_to)
 
     @property
     def finish_features(self) -> str | dict[str, Any]:
@@ -283,9 +283,10 @@ class LocalizerConf(RenamedFields):
 PRESETS: dict[str, dict[str, Any]] = {
     "pnp": {"refine": "pnp"},
     "pnp+icomma": {"refine": "pnp", "pnp": {"icomma_steps": 20}},
-    # the render rounds at 512 px: the finish re-estimates the pose at the query's own resolution, so the rounds
-    # only guide it there (docs/benchmarks.md, Localization suite: the same score at fewer pixels to render)
-    "pnp+photos": {"refine": "pnp", "photos": 3, "max_side": 512},
+    # the finish re-estimates the pose at the query's own resolution, so the render rounds only guide its windows:
+    # one matcher round, against the 512 px render that `sgloc map` made, and no tracking rounds (no render at
+    # query time; docs/benchmarks.md, Localization suite: the same score)
+    "pnp+photos": {"refine": "pnp", "photos": 3, "max_side": 512, "pnp": {"iterations": 1, "pool_rounds": 1}},
     # DISK + LightGlue against the renders and the photos (these through the source model as is: one triangulated
     # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at several times the
     # time; DISK's guided finish and its rounds keep the settings they were measured with (ratio 0.9; three rounds,

@@ -73,18 +73,32 @@ from .geometry import pose_change
 from .pnp import estimate_pose, tick
 
 
+class ObservedPoints:
+    """The observations of 3D points in one model image, indexed for nearest-observation queries: reading them
+    from pycolmap is a Python loop over every keypoint of the image, so a caller that asks about one image again
+    and again (a batch's log of hloc's keys) builds this once per image."""
+
+    def __init__(self, image: pycolmap.Image):
+        observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+        self.point3D_ids = np.array([pid for _, pid in observed], np.int64)
+        self.tree = cKDTree(np.array([xy for xy, _ in observed]).reshape(-1, 2))
+
+    def associate(self, keypoints: np.ndarray, tolerance: float) -> np.ndarray:
+        """3D point id ``[N]`` (-1: none) of each keypoint ``[N, 2]``: that of the observation within ``tolerance``
+        pixels of it (the nearest one)."""
+        ids = np.full(len(keypoints), -1, np.int64)
+        if not len(self.point3D_ids) or not len(keypoints):
+            return ids
+        distance, nearest = self.tree.query(np.asarray(keypoints, np.float64).reshape(-1, 2))
+        close = distance <= tolerance
+        ids[close] = self.point3D_ids[nearest[close]]
+        return ids
+
+
 def associate_points3D(keypoints: np.ndarray, image: pycolmap.Image, tolerance: float) -> np.ndarray:
     """3D point id ``[N]`` (-1: none) of each keypoint ``[N, 2]`` of ``image``: that of the model observation
     within ``tolerance`` pixels of it (the nearest one)."""
-    observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
-    ids = np.full(len(keypoints), -1, np.int64)
-    if not observed or not len(keypoints):
-        return ids
-    distance, nearest = cKDTree(np.array([xy for xy, _ in observed])).query(keypoints.astype(np.float64))
-    point_ids = np.array([pid for _, pid in observed], np.int64)
-    close = distance <= tolerance
-    ids[close] = point_ids[nearest[close]]
-    return ids
+    return ObservedPoints(image).associate(keypoints, tolerance)
 
 
 # "guided" matching's least cosine similarity per extractor where the conf leaves it open: RootSIFT descriptors of
