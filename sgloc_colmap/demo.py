@@ -1,14 +1,15 @@
 """End-to-end demo on a generated scene: no data to download, nothing outside this repository.
 
 Generates the synthetic room (7-Scenes layout: 3 training and 1 test sequence of 50 frames at 320x240), converts
-it into a COLMAP model with depth-backprojected points, runs ``sgloc map`` on it (:func:`sgloc_colmap.build_map.main`:
-preset "cpu", every 3rd training frame, 1000 iterations; splats, submaps, the semantic retrieval model where the
-map has more submaps than the localizer's ``every_submap_limit``, the submaps' renders, the photo finish's
-triangulation of the source poses and its photos' features; ``--train-retrieval`` trains the model always), localizes 5
-evenly spaced test frames (``--queries``) with each localizer preset of ``--modes`` (default: the coarse pose for
-reference, ``pnp`` and ``pnp+photos``, the modes to use; ``pnp+icomma`` and ``icomma`` on request), evaluates them,
-prints a table and writes a visual report (``report/panels.png``, ``report/error_cdf.png``,
-``report/trajectory.png``) into the output folder, the panels at the recommended mode's poses.
+it into a COLMAP model with depth-backprojected points, runs ``sgloc map`` on it
+(:func:`sgloc_colmap.build_map.main`: preset "cpu" with at most 100 k Gaussians, every 3rd training frame, 1000
+iterations; splats, submaps, the semantic retrieval model where the map has more submaps than the localizer's
+``every_submap_limit``, the submaps' renders, the photo finish's triangulation of the source poses and its photos'
+features; ``--train-retrieval`` trains the model always), localizes 5 evenly spaced test frames (``--queries``)
+with each localizer preset of ``--modes`` (default: the coarse pose for reference, ``pnp`` and ``pnp+photos``, the
+modes to use; ``pnp+icomma`` and ``icomma`` on request), evaluates them, prints a table and writes a visual report
+(``report/panels.png``, ``report/error_cdf.png``, ``report/trajectory.png``) into the output folder, the panels at
+the recommended mode's poses.
 
 Every step is skipped when its output exists (the map's stages as ``sgloc map --resume`` skips them), so a second
 run only redoes what is missing.
@@ -34,6 +35,9 @@ RECOMMENDED = ("pnp+photos", "pnp")  # the first of these that ran is the one sh
 LABELS = {"none": "coarse only", "pnp": "pnp", "pnp+photos": "pnp+photos", "pnp+icomma": "pnp+icomma",
           "icomma": "icomma"}
 NUM_PANELS = 4
+# the room's depth-backprojected points densify to about twice this under the cpu preset's budget: half of them
+# map it in the demo's minutes at the same accuracy (docs/benchmarks.md, The demo's budget)
+MAX_GAUSSIANS = 100_000
 
 
 class Steps:
@@ -165,7 +169,7 @@ def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1
     resume = (map_dir / MAP_JSON).is_file() or (map_dir / CHECKPOINT).is_file()
     step.staged("sgloc map", build_map.main, converted / "sfm", scene, map_dir, preset="cpu", iterations=iterations,
                 every=every, seed=seed, resume=resume, overwrite=not resume,
-                train_retrieval_model=train_retrieval_model)
+                train_retrieval_model=train_retrieval_model, max_gaussians=MAX_GAUSSIANS)
     queries, names = query_subset(converted / "queries_with_intrinsics.txt", out_dir, num_queries)
     list_test = out_dir / f"list_test_{len(names)}.txt"
     list_test.write_text("\n".join(names))
@@ -187,7 +191,8 @@ def main(out_dir: Path, seed: int = 0, num_queries: int = 5, iterations: int = 1
     written = step("visual report", None, visual_report, out_dir / "report", map_dir, scene, converted / "gt",
                    queries, results, errors, shown)
     summary = {"seconds": step.seconds, "modes": rows, "report": {k: str(v) for k, v in written.items()},
-               "recommended": shown, "num_queries": len(names), "iterations": iterations, "every": every}
+               "recommended": shown, "num_queries": len(names), "iterations": iterations, "every": every,
+               "max_gaussians": MAX_GAUSSIANS}
     (out_dir / "demo.json").write_text(json.dumps(summary, indent=2, default=float))
     print(f"\nsgloc demo: {len(names)} test frames of the generated room, map from every {every}rd training frame, "
           f"{iterations} iterations\n\n{table(rows)}\n")
