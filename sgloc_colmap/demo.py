@@ -2,7 +2,7 @@
 
 Generates the synthetic room (7-Scenes layout: 3 training and 1 test sequence of 50 frames at 320x240), converts
 it into a COLMAP model with depth-backprojected points, runs ``sgloc map`` on it
-(:func:`sgloc_colmap.build_map.main`: preset "cpu" with at most 100 k Gaussians, every 3rd training frame, 1000
+(:func:`sgloc_colmap.build_map.main`: preset "cpu" with a budget of ``MAX_GAUSSIANS``, every 3rd training frame, 1000
 iterations; splats, submaps, the semantic retrieval model where the map has more submaps than the localizer's
 ``every_submap_limit``, the submaps' renders, the photo finish's triangulation of the source poses and its photos'
 features; ``--train-retrieval`` trains the model always), localizes 5 evenly spaced test frames (``--queries``)
