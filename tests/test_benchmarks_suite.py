@@ -96,7 +96,7 @@ def test_a_variant_is_a_preset_with_fields_set():
     preset, overrides = suite.parse_variant("pnp+photos@max_side=512@pnp.iterations=3")
     assert (preset, overrides) == ("pnp+photos", {"max_side": 512, "pnp": {"iterations": 3}})
     conf = suite.variant_conf("pnp+photos@max_side=512@pnp.iterations=3")
-    assert (conf.photos, conf.max_side, conf.pnp.iterations, conf.pnp.pool_rounds) == (3, 512, 3, 1)
+    assert (conf.photos, conf.max_side, conf.pnp.iterations, conf.pnp.pool_rounds) == (3, 512, 3, 2)
     assert suite.parse_variant("pnp") == ("pnp", {})
     with pytest.raises(InputError, match="unknown localizer preset 'pnpx'"):
         suite.parse_variant("pnpx@max_side=512")

@@ -43,7 +43,8 @@ def test_localizer_presets_match_by_sift_or_by_disk():
     source model as is."""
     fast, disk = localizer_conf("pnp+photos"), localizer_conf("pnp+photos-disk")
     assert (fast.features, fast.finish_features, fast.pnp.iterations, fast.pnp.pool_rounds, fast.max_side,
-            fast.execution.num_threads) == ("sift", "sift-dense", 1, 1, 512, "auto")
+            fast.execution.num_threads) == ("sift", "sift-dense", 4, 2, 512, "auto")
+    assert fast.finish.from_matcher_round and not localizer_conf("pnp").finish.from_matcher_round
     assert fast.finish.guided_ratio == 0.8 and disk.finish.guided_ratio == 0.9
     assert disk.features == disk.finish_features == "disk+lightglue" and disk.finish.features is None
     assert (disk.photos, disk.candidates.accept_inliers, disk.pnp.iterations, disk.pnp.pool_rounds) == (3, 50, 3, 1)
@@ -70,13 +71,16 @@ FLAT_DEFAULTS = {
     "backend": None, "num_threads": "auto",
 }
 FLAT_PRESETS = {
-    "pnp": {}, "pnp+icomma": {"pnp_icomma_steps": 20}, "pnp+photos": {"photos": 3, "max_side": 512, "pnp_iterations": 1,
-                   "pnp_pool_rounds": 1},
+    "pnp": {}, "pnp+icomma": {"pnp_icomma_steps": 20}, "pnp+photos": {"photos": 3, "max_side": 512},
     "pnp+photos-disk": {"features": "disk+lightglue", "accept_inliers": 50, "pnp_iterations": 3,
                         "pnp_pool_rounds": 1, "photos": 3, "photo_features": None, "photo_guided_ratio": 0.9},
     "icomma": {"refine": "icomma"}, "none": {"refine": "none"}, "coarse": {"refine": "none", "filter": False},
     "track": {"track_consistency_px": 1.0},
 }
+
+
+# Fields added to the sections since, which have no flat name: their default, and the presets that set them.
+SECTION_FIELDS = {"finish.from_matcher_round": (False, {"pnp+photos": True})}
 
 
 def leaf_paths(conf, prefix: str = ""):
@@ -103,11 +107,18 @@ def test_every_preset_resolves_to_its_flat_values(preset, caplog):
     assert all(flat[name] == value for name, value in LocalizerConf.removed.items())  # the behaviour that remains
     for name, value in kept.items():
         assert resolved(conf, LocalizerConf.renamed.get(name, name)) == value, name
-    # every field of the sections is one of the flat ones (icomma compared whole)
-    assert set(leaf_paths(conf)) == {LocalizerConf.renamed.get(name, name) for name in kept}
-    # the flat names still build the same conf, each with a one-line warning
+    added = {path: presets.get(preset, default) for path, (default, presets) in SECTION_FIELDS.items()}
+    assert all(resolved(conf, path) == value for path, value in added.items())
+    # every field of the sections is one of the flat ones or an added one (icomma compared whole)
+    assert set(leaf_paths(conf)) == {LocalizerConf.renamed.get(name, name) for name in kept} | set(added)
+    # the flat names still build the same conf (the added fields set by their sections), each with a warning
     caplog.clear()
-    assert localizer_conf(flat) == conf and localizer_conf({"preset": preset, **FLAT_PRESETS[preset]}) == conf
+    sections = {}
+    for path, value in added.items():
+        section, leaf = path.split(".")
+        sections.setdefault(section, {})[leaf] = value
+    assert localizer_conf({**flat, **sections}) == conf
+    assert localizer_conf({"preset": preset, **FLAT_PRESETS[preset]}) == conf
     warned = [r.message for r in caplog.records if r.levelname == "WARNING"]
     assert "localizer option 'pnp_iterations' is now 'pnp.iterations'" in warned
     assert "localizer option 'pnp_track' was removed; its value True is the default, ignored" in warned

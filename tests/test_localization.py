@@ -597,9 +597,10 @@ def test_a_structure_pose_stands_where_the_map_agrees_and_joins_the_photo_finish
     assert not out.structure["accepted"] and "away from the map's pose" in out.structure["reason"]
     assert errors(matrix_from_rigid(out.cam_from_world), gt)[0] < 0.02
 
-    # with the photo finish, the structure's matches join the photos' in one PnP
-    photos = Localizer(room_map, {"preset": "pnp+photos", "photos": 2,
-                                  "finish": {"retrieved": 0, "features": PHOTO_FEATURES}},
+    # with the photo finish, the structure's matches join the photos' in one PnP (both after the tracking rounds:
+    # with hloc's features the finish never starts from the matcher round)
+    photos = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "finish": {
+                                  "retrieved": 0, "features": PHOTO_FEATURES, "from_matcher_round": False}},
                        source_model=model_dir, source_images=images)
     alone = photos.localize(image, camera(), coarse=coarse)
     pooled = photos.localize(image, camera(), coarse=coarse, structure=close)
@@ -618,9 +619,9 @@ def test_the_photo_finish_pools_the_last_render_rounds_inliers(room_map, splat_m
     model_dir, images = photo_model(splat_map, tmp_path)
     image, gt = query(splat_map, 2.5)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
-    # render rounds that pool (the preset's single matcher round has nothing to pool)
-    conf = {"preset": "pnp+photos", "photos": 2, "pnp": {"iterations": 4, "pool_rounds": 2},
-            "finish": {"retrieved": 0, "features": PHOTO_FEATURES}}
+    # the finish after the tracking rounds, which pool
+    conf = {"preset": "pnp+photos", "photos": 2,
+            "finish": {"retrieved": 0, "features": PHOTO_FEATURES, "from_matcher_round": False}}
     refined = Localizer(room_map, {**conf, "photos": 0}).localize(image, camera(), coarse=coarse).best
     points2D, points3D = refined.inlier_matches
     assert 20 <= len(points2D) == len(points3D) < refined.num_inliers
@@ -638,3 +639,35 @@ def test_the_photo_finish_pools_the_last_render_rounds_inliers(room_map, splat_m
     assert finish["accepted"] and from_photos[-1] > 0 and finish["num_points"] == from_photos[-1] + len(points2D)
     t, r = errors(matrix_from_rigid(pooled.cam_from_world), gt)
     assert t < 0.02 and r < 0.44
+
+
+def test_the_finish_from_the_matcher_round_tracks_only_where_it_is_rejected(room_map, splat_map, tmp_path,
+                                                                            monkeypatch):
+    """pnp+photos finishes from the matcher round's pose (one round, its inliers pooled with the photos'); where
+    that finish is rejected, the tracking rounds run and the finish again from their pose."""
+    from sgloc_colmap.localization import photos as photos_module
+
+    from_photos = []
+    real = photos_module.guided_correspondences
+    monkeypatch.setattr(photos_module, "guided_correspondences",
+                        lambda *args: (lambda out: from_photos.append(len(out[0])) or out)(real(*args)))
+    model_dir, images = photo_model(splat_map, tmp_path)
+    image, gt = query(splat_map, 2.5)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
+    conf = {"preset": "pnp+photos", "photos": 2, "finish": {"retrieved": 0, "features": PHOTO_FEATURES}}
+    out = Localizer(room_map, conf, source_model=model_dir, source_images=images).localize(
+        image, camera(), coarse=coarse)
+    best = out.best
+    assert best.iterations == 1 and best.photos["accepted"] and "after_matcher_round" not in best.photos
+    assert best.photos["num_points"] == from_photos[-1] + len(best.inlier_matches[0]) > from_photos[-1] > 0
+    t, r = errors(matrix_from_rigid(out.cam_from_world), gt)
+    assert t < 0.02 and r < 0.44
+
+    # a bound no finish meets: rejected from the matcher round, the tracking rounds run, rejected again
+    strict = {**conf, "finish": {**conf["finish"], "max_change": 1e-12}}
+    out = Localizer(room_map, strict, source_model=model_dir, source_images=images).localize(
+        image, camera(), coarse=coarse)
+    best = out.best
+    assert best.iterations > 1 and not best.photos["accepted"]
+    assert not best.photos["after_matcher_round"]["accepted"] and "away from" in best.photos["reason"]
+    assert out.success and errors(matrix_from_rigid(out.cam_from_world), gt)[0] < 0.05  # the tracked pose stands

@@ -148,6 +148,11 @@ class FinishConf:
     guided_ratio: float = doc_field(0.8, "guided: the best keypoint's descriptor distance at most this times the "
                                     "second best's in the window (Lowe's ratio: repeated structure puts look-alikes "
                                     "side by side; 1: off).")
+    from_matcher_round: bool = doc_field(False, "finish from the pnp matcher round's pose, before any tracking "
+                                         "round (the pnp rounds rendering nothing at query time); where that finish "
+                                         "is rejected, the chosen candidate's tracking rounds run and it finishes "
+                                         "again from their pose. Not with hloc's features, whose pose is checked "
+                                         "against the tracked one.")
     fallbacks: int = doc_field(2, "when no candidate could be refined, try the photos nearest to this many coarse "
                                "candidates, best PSNR first (as hloc does with its retrieved images).")
     fallback_inliers: int = doc_field(50, "a pose from those photos is accepted with this many PnP inliers (no "
@@ -284,9 +289,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pnp": {"refine": "pnp"},
     "pnp+icomma": {"refine": "pnp", "pnp": {"icomma_steps": 20}},
     # the finish re-estimates the pose at the query's own resolution, so the render rounds only guide its windows:
-    # one matcher round, against the 512 px render that `sgloc map` made, and no tracking rounds (no render at
-    # query time; docs/benchmarks.md, Localization suite: the same score)
-    "pnp+photos": {"refine": "pnp", "photos": 3, "max_side": 512, "pnp": {"iterations": 1, "pool_rounds": 1}},
+    # the finish from the matcher round against the 512 px render that `sgloc map` made, the tracking rounds only
+    # where it is rejected (docs/benchmarks.md, Localization suite: the same score)
+    "pnp+photos": {"refine": "pnp", "photos": 3, "max_side": 512, "finish": {"from_matcher_round": True}},
     # DISK + LightGlue against the renders and the photos (these through the source model as is: one triangulated
     # with them, as `sgloc convert triangulate` does by default): the more accurate finish, at several times the
     # time; DISK's guided finish and its rounds keep the settings they were measured with (ratio 0.9; three rounds,

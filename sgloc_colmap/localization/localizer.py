@@ -11,6 +11,7 @@ coarse pose, ``success=False`` and the reason, as hloc falls back to the top ret
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import time
@@ -247,10 +248,15 @@ class Localizer:
                 c.reason = f"dropped by the PSNR filter ({value:.1f} dB, best {psnrs.max():.1f} dB)"
         return [int(i) for i in np.argsort(-psnrs, kind="stable")]
 
-    def refine(self, frame: Frame, candidate: PoseCandidate) -> None:
-        """Refine one candidate in place: ``refined``, ``num_inliers``, ``refined_psnr``, ``final_score``,
-        ``reason`` (None when the refinement succeeded)."""
-        conf = self.conf
+    @functools.cached_property
+    def matcher_round_conf(self) -> LocalizerConf:
+        """``conf`` with the pnp matcher round alone (``finish.from_matcher_round``)."""
+        return dataclasses.replace(self.conf, pnp=dataclasses.replace(self.conf.pnp, iterations=1, pool_rounds=1))
+
+    def refine(self, frame: Frame, candidate: PoseCandidate, conf: LocalizerConf | None = None) -> None:
+        """Refine one candidate in place (with ``conf``, default the localizer's): ``refined``, ``num_inliers``,
+        ``refined_psnr``, ``final_score``, ``reason`` (None when the refinement succeeded)."""
+        conf = conf or self.conf
         pose = matrix_from_rigid(candidate.cam_from_world)
         if conf.refine == "pnp":
             result = refine_pnp(self.map, frame, pose, conf, self.views)
@@ -391,7 +397,11 @@ class Localizer:
         if retrieval["method"] == EVERY_SUBMAP:  # unranked: the filter's order is their rank (the finish's too)
             candidates, order = [candidates[i] for i in order], list(range(len(order)))
         timings["filter"] = time.perf_counter() - start - timings["retrieval"]
-        chosen = self.refine_and_choose(frame, candidates, order)
+        # finish.from_matcher_round: the candidates' matcher rounds alone before the finish, the tracking rounds
+        # only where it is rejected
+        early = (self.conf.photos and self.conf.finish.from_matcher_round and self.conf.refine == "pnp"
+                 and structure is None)
+        chosen = self.refine_and_choose(frame, candidates, order, self.matcher_round_conf if early else None)
         timings["refine"] = time.perf_counter() - start - timings["retrieval"] - timings["filter"]
         best = candidates[chosen]
         success = best.refined is not None
@@ -407,7 +417,14 @@ class Localizer:
             finish_start = time.perf_counter()
             coarse_poses = [matrix_from_rigid(c.cam_from_world) for c in candidates]  # in retrieval order
             if success:  # the structure's own 2D-3D matches join the photos' where it stood
-                self.finish(frame, best, True, coarse_poses, structure if checked and checked["accepted"] else None)
+                accepted = self.finish(frame, best, True, coarse_poses,
+                                       structure if checked and checked["accepted"] else None)
+                if early and not accepted:  # the tracking rounds, then the finish again from their pose
+                    first = best.photos
+                    self.refine(frame, best)
+                    if best.refined is not None:
+                        self.finish(frame, best, True, coarse_poses)
+                    best.photos = {**(best.photos or {}), "after_matcher_round": first}
             else:  # as hloc: the photos nearest to the best coarse poses
                 for i in order[: self.conf.finish.fallbacks]:
                     if self.finish(frame, candidates[i], False, coarse_poses):
@@ -425,39 +442,41 @@ class Localizer:
             candidates=candidates, chosen=chosen, timings=timings, success=success, reason=reason,
             retrieval=retrieval, structure=checked)
 
-    def refine_and_choose(self, frame: Frame, candidates: list[PoseCandidate], order: list[int]) -> int:
-        """Refine the kept candidates of ``order`` (all candidates, best filter score first), stopping early at a
-        clearly right one; when none refines, the dropped ones next, in the same order.
+    def refine_and_choose(self, frame: Frame, candidates: list[PoseCandidate], order: list[int],
+                          conf: LocalizerConf | None = None) -> int:
+        """Refine the kept candidates of ``order`` (all candidates, best filter score first; ``conf``: the
+        refinement's, default the localizer's), stopping early at a clearly right one; when none refines, the
+        dropped ones next, in the same order.
         Return the chosen index: the best refined candidate, else the first of ``order`` (its coarse pose)."""
-        conf = self.conf
+        conf = conf or self.conf
         kept = [i for i in order if candidates[i].kept]
         if conf.refine == "none":
             for i in kept:
                 c = candidates[i]
                 c.refined, c.refined_psnr, c.final_score = c.cam_from_world, c.psnr, c.psnr
             return order[0]
-        self._refine_in_order(frame, candidates, kept)
+        self._refine_in_order(frame, candidates, kept, conf)
         dropped = [i for i in order if not candidates[i].kept]
         if dropped and all(candidates[i].refined is None for i in kept):
             # an absolute PSNR says little where the map renders unlike the photos (all candidates score low)
             logger.debug(f"localize: no kept candidate refined, refining the {len(dropped)} dropped ones")
-            self._refine_in_order(frame, candidates, dropped)
+            self._refine_in_order(frame, candidates, dropped, conf)
         refined = [i for i in order if candidates[i].refined is not None]
         if not refined:
             return order[0]
         return max(refined, key=lambda i: (candidates[i].final_score, candidates[i].refined_psnr))
 
-    def _refine_in_order(self, frame: Frame, candidates: list[PoseCandidate], order: list[int]) -> None:
+    def _refine_in_order(self, frame: Frame, candidates: list[PoseCandidate], order: list[int],
+                         conf: LocalizerConf) -> None:
         """Refine the first ``conf.candidates.max_refine`` candidates of ``order`` until one is accepted (pnp:
         enough matcher inliers, and a render no worse than the coarse one)."""
-        conf = self.conf
         for rank, i in enumerate(order):
             c = candidates[i]
             if rank >= conf.candidates.max_refine:
                 c.reason = f"not refined (candidates.max_refine={conf.candidates.max_refine})"
                 continue
             start = time.perf_counter()
-            self.refine(frame, c)
+            self.refine(frame, c, conf)
             c.timings["total"] = time.perf_counter() - start
             accept = conf.candidates
             if (conf.refine == "pnp" and c.refined is not None and c.match_inliers >= accept.accept_inliers
