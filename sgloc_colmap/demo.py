@@ -35,8 +35,8 @@ RECOMMENDED = ("pnp+photos", "pnp")  # the first of these that ran is the one sh
 LABELS = {"none": "coarse only", "pnp": "pnp", "pnp+photos": "pnp+photos", "pnp+icomma": "pnp+icomma",
           "icomma": "icomma"}
 NUM_PANELS = 4
-# the room's depth-backprojected points densify to about twice this under the cpu preset's budget: half of them
-# map it in the demo's minutes at the same accuracy (docs/benchmarks.md, The demo's budget)
+# the room's depth-backprojected points densify up to the cpu preset's own budget; this smaller one maps it in the
+# demo's minutes at the same accuracy (docs/benchmarks.md, The demo's budget)
 MAX_GAUSSIANS = 100_000
 
 
