@@ -424,7 +424,7 @@ class Localizer:
                     self.refine(frame, best)
                     if best.refined is not None:
                         self.finish(frame, best, True, coarse_poses)
-                    best.photos = {**(best.photos or {}), "after_matcher_round": first}
+                        best.photos = {**best.photos, "after_matcher_round": first}
             else:  # as hloc: the photos nearest to the best coarse poses
                 for i in order[: self.conf.finish.fallbacks]:
                     if self.finish(frame, candidates[i], False, coarse_poses):
