@@ -465,6 +465,30 @@ def test_photo_finish_by_the_feature_matcher(room_map, splat_map, tmp_path, monk
     assert t < 0.02 and r < 0.44
 
 
+def test_the_fallback_finishes_match_each_photo_once(room_map, splat_map, tmp_path, monkeypatch):
+    """Where no candidate refines, each fallback finishes from its coarse pose with the matcher; the photos that
+    two fallbacks both choose are matched with the query once."""
+    from sgloc_colmap.localization import photos as photos_module
+
+    model_dir, images = photo_model(splat_map, tmp_path)
+    _, gt = query(splat_map, 2.5)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=seed)) for seed in (9, 10)]
+    calls = []
+    real = photos_module.match_features
+    monkeypatch.setattr(photos_module, "match_features",
+                        lambda query_features, ref, conf: calls.append(1) or real(query_features, ref, conf))
+    localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2,
+                                     "finish": {"retrieved": 2, "features": PHOTO_FEATURES}},
+                          source_model=model_dir, source_images=images)
+    noise = np.random.default_rng(1).random((HEIGHT, WIDTH, 3)).astype(np.float32)
+    out = localizer.localize(noise, camera(), coarse=coarse)
+    tried = [c.photos for c in out.candidates if c.photos]
+    assert not out.success and len(tried) == localizer.conf.finish.fallbacks == 2
+    assert all(finish["from"] == "coarse" and finish["photos"] for finish in tried)
+    assert len(calls) == len(set().union(*(finish["photos"] for finish in tried))) < sum(
+        len(finish["photos"]) for finish in tried)
+
+
 def test_guided_photo_finish_matches_without_the_matcher(room_map, splat_map, tmp_path, monkeypatch):
     """finish.matching="guided": the photos' 3D points projected with the refined pose find their query keypoints
     by descriptor within a window, no matcher call, and the pose is as good as the matcher's; the query's keypoints

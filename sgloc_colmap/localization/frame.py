@@ -47,6 +47,8 @@ class Frame:
         full: the query at its own (undistorted) resolution, itself unless made smaller by :meth:`from_query`;
         raw: the query as given, with its own camera model (distorted pixels where it has distortion), for matching
             real photos, which are not resampled either; ``full`` for a pinhole query.
+        photo_matches: the photo finish's matches [M, 2] of these features with mapping photos, by feature conf
+            digest and photo name (a query's fallback finishes choose mostly the same photos: each pair once).
     """
 
     def __init__(self, image: np.ndarray, camera: pycolmap.Camera):
@@ -55,6 +57,7 @@ class Frame:
         self._features: dict[str, Features] = {}
         self._scaled: dict[int, Frame] = {}
         self._tensor: torch.Tensor | None = None
+        self.photo_matches: dict[str, dict[str, np.ndarray]] = {}
         self.full = self.raw = self
 
     @classmethod

@@ -325,15 +325,20 @@ class PhotoResult:
 
 
 def photo_correspondences(photos: ReferencePhotos, query_features: Features, chosen: Sequence[pycolmap.Image],
-                          conf: LocalizerConf) -> tuple[np.ndarray, np.ndarray, int]:
+                          conf: LocalizerConf, matched: dict[str, np.ndarray] | None = None
+                          ) -> tuple[np.ndarray, np.ndarray, int]:
     """The query's 2D-3D matches through the ``chosen`` photos: the query (``query_features``, full-resolution
     pixels) matched with each photo, each match to a photo keypoint with a 3D point kept once per (query keypoint,
-    3D point) in the order found. Returns (points2D [M, 2], points3D [M, 3], raw matches)."""
+    3D point) in the order found; ``matched``: each photo's matches [M, 2] by name, read where present and filled
+    where not (the same query's earlier calls). Returns (points2D [M, 2], points3D [M, 3], raw matches)."""
     pairs: dict[tuple[int, int], np.ndarray] = {}
     num_matches = 0
+    matched = {} if matched is None else matched
     for image in chosen:
         ref = photos.features(image, conf.finish_features, conf.finish.association_px)
-        matches, _ = match_features(query_features, ref.features, conf.finish_features)
+        if image.name not in matched:
+            matched[image.name] = match_features(query_features, ref.features, conf.finish_features)[0]
+        matches = matched[image.name]
         num_matches += len(matches)
         for q, r in matches[ref.point3D_ids[matches[:, 1]] >= 0].tolist():
             pairs.setdefault((q, int(ref.point3D_ids[r])), ref.points3D[r])
@@ -417,7 +422,9 @@ def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np
             points2D, points3D, result.num_matches = guided_correspondences(photos, query_features, chosen, pose,
                                                                             query.camera, window, conf)
         else:
-            points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf)
+            matched = query.photo_matches.setdefault(conf_digest(conf.finish_features), {})
+            points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf,
+                                                                           matched)
         if extra is not None:
             points2D, points3D = np.concatenate([points2D, extra[0]]), np.concatenate([points3D, extra[1]])
         start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
