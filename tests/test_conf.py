@@ -67,7 +67,7 @@ FLAT_DEFAULTS = {
     "photo_association_px": 0.1, "photo_max_error": 12.0, "photo_max_change": 0.05, "photo_points_only": False,
     "photo_matching": "guided", "photo_guided_px": (24.0, 6.0), "photo_guided_similarity": None,
     "photo_guided_ratio": 0.8, "photo_query_features": "full", "photo_pool_render": True, "photo_fallbacks": 2,
-    "photo_fallback_inliers": 50, "photo_disk_cache": True, "render_disk_cache": True, "device": "cpu",
+    "photo_fallback_inliers": 25, "photo_disk_cache": True, "render_disk_cache": True, "device": "cpu",
     "backend": None, "num_threads": "auto",
 }
 FLAT_PRESETS = {
@@ -80,7 +80,7 @@ FLAT_PRESETS = {
 
 
 # Fields added to the sections since, which have no flat name: their default, and the presets that set them.
-SECTION_FIELDS = {"finish.from_matcher_round": (False, {"pnp+photos": True})}
+SECTION_FIELDS = {"finish.from_matcher_round": (False, {"pnp+photos": True}), "finish.fallback_max_error": (0.012, {})}
 
 
 def leaf_paths(conf, prefix: str = ""):

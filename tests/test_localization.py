@@ -466,17 +466,20 @@ def test_photo_finish_by_the_feature_matcher(room_map, splat_map, tmp_path, monk
 
 
 def test_the_fallback_finishes_match_each_photo_once(room_map, splat_map, tmp_path, monkeypatch):
-    """Where no candidate refines, each fallback finishes from its coarse pose with the matcher; the photos that
-    two fallbacks both choose are matched with the query once."""
+    """Where no candidate refines, each fallback finishes from its coarse pose with the matcher, under a RANSAC
+    threshold relative to the query's size; the photos that two fallbacks both choose are matched with the query
+    once."""
     from sgloc_colmap.localization import photos as photos_module
 
     model_dir, images = photo_model(splat_map, tmp_path)
     _, gt = query(splat_map, 2.5)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=seed)) for seed in (9, 10)]
-    calls = []
-    real = photos_module.match_features
+    calls, thresholds = [], []
+    real, real_pose = photos_module.match_features, photos_module.estimate_pose
     monkeypatch.setattr(photos_module, "match_features",
                         lambda query_features, ref, conf: calls.append(1) or real(query_features, ref, conf))
+    monkeypatch.setattr(photos_module, "estimate_pose", lambda points2D, points3D, cam, max_error: thresholds.append(
+        max_error) or real_pose(points2D, points3D, cam, max_error))
     localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2,
                                      "finish": {"retrieved": 2, "features": PHOTO_FEATURES}},
                           source_model=model_dir, source_images=images)
@@ -484,6 +487,8 @@ def test_the_fallback_finishes_match_each_photo_once(room_map, splat_map, tmp_pa
     out = localizer.localize(noise, camera(), coarse=coarse)
     tried = [c.photos for c in out.candidates if c.photos]
     assert not out.success and len(tried) == localizer.conf.finish.fallbacks == 2
+    # nothing bounds a fallback's pose: its RANSAC threshold is relative to the query's size, not hloc's 12 px
+    assert thresholds == [pytest.approx(localizer.conf.finish.fallback_max_error * max(WIDTH, HEIGHT))] * 2
     assert all(finish["from"] == "coarse" and finish["photos"] for finish in tried)
     assert len(calls) == len(set().union(*(finish["photos"] for finish in tried))) < sum(
         len(finish["photos"]) for finish in tried)

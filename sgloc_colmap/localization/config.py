@@ -155,8 +155,11 @@ class FinishConf:
                                          "against the tracked one.")
     fallbacks: int = doc_field(2, "when no candidate could be refined, try the photos nearest to this many coarse "
                                "candidates, best PSNR first (as hloc does with its retrieved images).")
-    fallback_inliers: int = doc_field(50, "a pose from those photos is accepted with this many PnP inliers (no "
+    fallback_inliers: int = doc_field(25, "a pose from those photos is accepted with this many PnP inliers (no "
                                       "refined pose bounds it).")
+    fallback_max_error: float = doc_field(0.012, "RANSAC threshold of those poses, a fraction of the query's longer "
+                                          "side (hloc's 12 px at 1000 px): under a fixed pixel threshold, random "
+                                          "matches of a small image agree on a pose.")
 
 
 @dataclass
@@ -272,6 +275,8 @@ class LocalizerConf(RenamedFields):
         if len(icomma.levels) != len(icomma.steps) or not icomma.levels:
             raise InputError("icomma.levels and icomma.steps must have the same (non-zero) length")
         check_threads(self.execution.num_threads, "execution.num_threads")
+        if not 0.0 < finish.fallback_max_error < 1.0:
+            raise InputError(f"finish.fallback_max_error must be in (0, 1), got {finish.fallback_max_error}")
         if not 0.0 < finish.guided_ratio <= 1.0:
             raise InputError(f"finish.guided_ratio must be in (0, 1], got {finish.guided_ratio}")
         if not finish.guided_px or min(finish.guided_px) <= 0:

@@ -432,7 +432,8 @@ def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np
         if len(points2D) < max(min_inliers, 4):
             result.reason = f"{len(points2D)} 2D-3D matches through {len(chosen)} photos (need {min_inliers})"
             return result
-        ret = estimate_pose(points2D, points3D, query.camera, finish.max_error)
+        threshold = finish.max_error if max_change is not None else finish.fallback_max_error * max(query.size)
+        ret = estimate_pose(points2D, points3D, query.camera, threshold)
         start = tick(result.timings, "pnp", start)
         if ret is None:
             result.reason = f"no PnP pose from {len(points2D)} 2D-3D matches"
