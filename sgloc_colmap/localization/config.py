@@ -132,8 +132,9 @@ class FinishConf:
     association_px: float = doc_field(0.1, "a photo keypoint takes the 3D point observed this close to it (the "
                                       "model triangulated with these features: the same positions; any other "
                                       "model: only where they coincide).")
-    max_error: float = doc_field(12.0, "RANSAC threshold, pixels of the query as given (hloc's localize_sfm "
-                                 "default: a loose threshold leaves more inliers to the final refinement).")
+    max_error: float = doc_field(12.0, "RANSAC threshold of the finish from a refined pose, pixels of the query as "
+                                 "given (hloc's localize_sfm default: a loose threshold leaves more inliers to the "
+                                 "final refinement; the fallback's: fallback_max_error).")
     max_change: float = doc_field(0.05, "accept the new pose only this close to the render-based one (radians + "
                                   "translation relative to the median depth of its points).")
     matching: str = doc_field("guided", "guided: the photos' 3D points projected with the refined pose, each taking "
