@@ -25,7 +25,8 @@ within ``conf.finish.max_change`` of it (radians + translation relative to the s
 association cannot move a right pose far.
 When no candidate could be refined against the renders, the same step from the best coarse candidates (at most
 ``conf.finish.fallbacks``) is what hloc does with retrieved images; its pose is accepted with
-``conf.finish.fallback_inliers`` inliers.
+``conf.finish.fallback_inliers`` inliers under a RANSAC threshold relative to the query's size
+(``conf.finish.fallback_max_error``), as nothing bounds it.
 
 Its 3D points: the map's own triangulation of its source model's poses with ``conf.finish.features``
 (:func:`triangulated_reference`), or the model given to the :class:`~.localizer.Localizer` as is, or, with
