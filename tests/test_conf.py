@@ -80,7 +80,8 @@ FLAT_PRESETS = {
 
 
 # Fields added to the sections since, which have no flat name: their default, and the presets that set them.
-SECTION_FIELDS = {"finish.from_matcher_round": (False, {"pnp+photos": True}), "finish.fallback_max_error": (0.012, {})}
+SECTION_FIELDS = {"finish.from_matcher_round": (False, {"pnp+photos": True}), "finish.fallback_max_error": (0.012, {}),
+                  "finish.shared_sift": (True, {})}
 
 
 def leaf_paths(conf, prefix: str = ""):

@@ -8,6 +8,7 @@ import kornia.feature as KF
 import numpy as np
 import pycolmap
 import pytest
+import scipy.spatial
 import torch
 
 from sgloc_colmap.errors import InputError
@@ -24,6 +25,8 @@ from sgloc_colmap.features import (
     match_features,
     matchers,
     resolve_conf,
+    sift_subset,
+    sift_subset_applies,
     weights,
 )
 from sgloc_colmap.features.extractors import AlikedExtractor, DiskExtractor
@@ -245,6 +248,40 @@ def test_sift_keypoints_sit_on_blob_centres():
     feats = extract(image, "sift")
     error = np.linalg.norm(feats.keypoints[None] - centres[:, None], axis=2).min(axis=1)
     assert np.all(error < 0.06)  # OpenCV's default upscaling would put them 0.35 px off
+
+
+def test_sift_subset_stands_for_an_extraction_at_a_smaller_size(herzjesu):
+    """The dense SIFT of a 768x512 photo, cut to what the `sift` conf detects at 384x256, gives about the keypoints
+    of that extraction and matches as many, as well, with the other photo's."""
+    half = [cv2.resize(herzjesu[f"image{i}"], (384, 256), interpolation=cv2.INTER_AREA) for i in (0, 1)]
+    own, other = extract(half[0], "sift"), extract(half[1], "sift")
+    dense = extract(herzjesu["image0"], "sift-dense")
+    subset = sift_subset(dense, "sift", (384, 256))
+    assert subset.image_size == (384, 256) and len(dense) > 4 * len(subset)
+    assert 0.8 * len(own) <= len(subset) <= 1.25 * len(own)
+    finest = 1.6 * 2 ** (0.5 / 3)  # the `sift` conf's sigma and layers: the finest keypoint OpenCV reports
+    assert subset.scales.min() >= 0.999 * finest and own.scales.min() >= 0.999 * finest
+    assert subset.scores.min() * 3 >= 0.04 and own.scores.min() * 3 >= 0.04
+    distance, _ = scipy.spatial.cKDTree(subset.keypoints).query(own.keypoints)
+    assert np.mean(distance < 1.0) >= 0.7  # the same keypoints, found in the finer image
+    half_px = np.diag([2.0, 2.0, 1.0])  # pixels at 384x256 -> 768x512 (exact in COLMAP's convention)
+    fundamental = half_px.T @ herzjesu["F"] @ half_px
+    inliers = {}
+    for name, feats in (("own", own), ("subset", subset)):
+        matches, _ = match_features(feats, other, "sift")
+        error = sampson_px(fundamental, feats.keypoints[matches[:, 0]], other.keypoints[matches[:, 1]])
+        inliers[name] = int(np.sum(error < 1.0))
+    assert inliers["subset"] >= 0.9 * inliers["own"] > 100
+    strongest = sift_subset(dense, {"preset": "sift", "extractor": {"max_keypoints": 100}}, (384, 256))
+    assert len(strongest) == 100 and strongest.scores.min() >= np.sort(subset.scores)[-100]
+
+
+def test_sift_subset_applies_to_one_detector_with_a_lower_threshold():
+    assert sift_subset_applies("sift-dense", "sift") and sift_subset_applies("sift", "sift")
+    assert not sift_subset_applies("sift", "sift-dense")  # the higher threshold has lost keypoints
+    assert not sift_subset_applies("disk+lightglue", "sift") and not sift_subset_applies("sift", "disk+lightglue")
+    assert not sift_subset_applies({"preset": "sift-dense", "extractor": {"root_sift": False}}, "sift")
+    assert not sift_subset_applies({"preset": "sift-dense", "extractor": {"n_octave_layers": 4}}, "sift")
 
 
 @pytest.fixture(scope="module")

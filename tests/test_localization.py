@@ -520,6 +520,38 @@ def test_guided_photo_finish_matches_without_the_matcher(room_map, splat_map, tm
     assert (2 * WIDTH, 2 * HEIGHT) in extracted
 
 
+def test_the_matcher_takes_the_query_sift_from_the_finish(room_map, splat_map, tmp_path, monkeypatch):
+    """finish.shared_sift: with SIFT for the matcher and the finish, a pinhole query (twice the map's resolution) is
+    extracted once, with the finish's conf, and the matcher round takes from it the keypoints its own conf detects
+    at the working resolution; the pose is as good as with two extractions."""
+    from sgloc_colmap.features import extract
+    from sgloc_colmap.io import scaled_size
+    from sgloc_colmap.localization import frame as frame_module
+
+    model_dir, images = points_model(splat_map, tmp_path, lambda render: extract(
+        np.round(render["rgb"] * 255).astype(np.uint8), "sift-dense").keypoints.astype(np.float64))
+    big = camera(2 * WIDTH, 2 * HEIGHT)
+    image, gt = query(splat_map, 2.5, big)
+    coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]
+    extracted = []
+    real = frame_module.extract
+    monkeypatch.setattr(frame_module, "extract",
+                        lambda pixels, conf: extracted.append((pixels.shape[1], conf)) or real(pixels, conf))
+    for shared in (True, False):
+        extracted.clear()
+        localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2, "features": "sift",
+                                         "finish": {"retrieved": 0, "features": "sift-dense", "shared_sift": shared}},
+                              source_model=model_dir, source_images=images)
+        working = scaled_size(2 * WIDTH, 2 * HEIGHT, localizer.max_side)[0]
+        out = localizer.localize(image, big, coarse=coarse)
+        finish = out.best.photos
+        assert out.success and finish["accepted"] and out.best.match_inliers >= localizer.conf.min_inliers, finish
+        t, r = errors(matrix_from_rigid(out.cam_from_world), gt)
+        assert t < 0.02 and r < 0.44, shared
+        own = [] if shared else [(working, "sift")]
+        assert sorted(extracted) == sorted([(2 * WIDTH, "sift-dense"), *own]), shared
+
+
 def test_guided_matching_skips_look_alikes_within_the_window():
     """A photo's 3D point projected between two query keypoints of almost the same descriptor takes neither (Lowe's
     ratio within the window); one clearly closer is taken; with the ratio off (1.0), the more similar look-alike is."""

@@ -169,6 +169,45 @@ def extract(image: Image, conf: Conf = DEFAULT_CONF, device: torch.device | str 
     )
 
 
+def sift_subset_applies(source: Conf, target: Conf) -> bool:
+    """Whether :func:`sift_subset` can stand for an extraction with ``target`` from ``source``'s features: both
+    SIFT of one detector and descriptor, ``source``'s contrast threshold no higher than ``target``'s."""
+    s, t = resolve_conf(source)["extractor"], resolve_conf(target)["extractor"]
+    if not s["name"] == t["name"] == "sift":
+        return False
+    same = all(s[k] == t[k] for k in ("root_sift", "edge_threshold", "n_octave_layers", "sigma"))
+    return same and s["contrast_threshold"] <= t["contrast_threshold"]
+
+
+def sift_subset(features: Features, conf: Conf, image_size: tuple[int, int]) -> Features:
+    """The SIFT ``features`` of an image that an extraction with ``conf`` from the same image at ``image_size``
+    (width, height; at most the features' size) would detect, in the pixels of that size (see
+    :func:`sift_subset_applies` for the confs it holds for).
+
+    OpenCV's SIFT reports no keypoint finer than ``sigma * 2 ** (0.5 / n_octave_layers)`` pixels of the image it
+    describes (its first octave is that image upscaled 2x, and the interpolation reaches half a layer below the
+    first) and none whose response is under ``contrast_threshold / n_octave_layers``: the keypoints of a finer
+    image with a lower threshold that pass both, at the extraction's resolution (``conf``'s ``resize_max``), the
+    strongest ``max_keypoints`` of them. The positions and descriptors are the finer image's.
+    """
+    section = resolve_conf(conf)["extractor"]
+    width, height = image_size
+    factors = np.array([width / features.image_size[0], height / features.image_size[1]], np.float32)
+    side = max(width, height)
+    resize = section["resize_max"] / side if section["resize_max"] is not None and side > section["resize_max"] else 1
+    layers = section["n_octave_layers"]
+    finest = section["sigma"] * 2 ** (0.5 / layers) * (1 - 1e-3)  # OpenCV's float round-off at the bound
+    keep = np.flatnonzero((features.scales * float(factors.mean()) * resize >= finest)
+                          & (features.scores * layers >= section["contrast_threshold"]))
+    count = section["max_keypoints"]
+    if count is not None and 0 < count < len(keep):
+        keep = keep[np.argsort(-features.scores[keep], kind="stable")[:count]]
+    return Features(keypoints=(features.keypoints[keep] * factors).astype(np.float32), scores=features.scores[keep],
+                    descriptors=features.descriptors[keep], image_size=(width, height),
+                    scales=features.scales[keep] * float(factors.mean()), oris=features.oris[keep],
+                    extractor=features.extractor)
+
+
 def _to_matcher_input(feats: Features, device: torch.device) -> dict[str, torch.Tensor]:
     """Tensors for a matcher: keypoints back in the (0, 0)-centred convention the networks were trained in."""
     data = {

@@ -161,6 +161,11 @@ class FinishConf:
     fallback_max_error: float = doc_field(0.012, "RANSAC threshold of those poses, a fraction of the query's longer "
                                           "side (hloc's 12 px at 1000 px): under a fixed pixel threshold, random "
                                           "matches of a small image agree on a pose.")
+    shared_sift: bool = doc_field(True, "the pnp matcher round takes the query's SIFT from the finish's (extracted "
+                                  "once, from the query as given): the keypoints that the matcher's SIFT would "
+                                  "detect at the working resolution, moved into its pixels, instead of a second "
+                                  "extraction. Where both feature confs are SIFT of one detector, the finish's "
+                                  "contrast threshold no higher.")
 
 
 @dataclass

@@ -6,6 +6,7 @@ its own pixels (``resize_image`` rescales the intrinsics per axis, which is exac
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Any
 
@@ -14,7 +15,7 @@ import pycolmap
 import torch
 
 from ..errors import InputError
-from ..features import Features, extract
+from ..features import Features, extract, sift_subset
 from ..io import intrinsics_matrix, is_pinhole, pinhole_camera, resize_image, scaled_size, undistort_image
 
 
@@ -49,6 +50,8 @@ class Frame:
             real photos, which are not resampled either; ``full`` for a pinhole query.
         photo_matches: the photo finish's matches [M, 2] of these features with mapping photos, by feature conf
             digest and photo name (a query's fallback finishes choose mostly the same photos: each pair once).
+        feature_sources: the frame and conf whose SIFT stands for this frame's features of a conf, by conf
+            (:meth:`take_features`).
     """
 
     def __init__(self, image: np.ndarray, camera: pycolmap.Camera):
@@ -58,6 +61,7 @@ class Frame:
         self._scaled: dict[int, Frame] = {}
         self._tensor: torch.Tensor | None = None
         self.photo_matches: dict[str, dict[str, np.ndarray]] = {}
+        self.feature_sources: dict[str, tuple[Frame, str | dict[str, Any]]] = {}
         self.full = self.raw = self
 
     @classmethod
@@ -85,11 +89,41 @@ class Frame:
         return self._tensor
 
     def features(self, conf: str | dict[str, Any]) -> Features:
-        """Local features of this image with a feature conf (computed once per conf)."""
+        """Local features of this image with a feature conf (computed once per conf; from another frame's where
+        :meth:`take_features` says so)."""
         key = json.dumps(conf, sort_keys=True)
         if key not in self._features:
-            self._features[key] = extract(self.image, conf)
+            if key in self.feature_sources:
+                source, source_conf = self.feature_sources[key]
+                found = source.features(source_conf)
+                if source is self.raw and self.raw is not self.full:  # distorted pixels: into the pinhole ones
+                    found = self.full.from_raw(found)
+                self._features[key] = sift_subset(found, conf, self.size)
+            else:
+                self._features[key] = extract(self.image, conf)
         return self._features[key]
+
+    def take_features(self, conf: str | dict[str, Any], source: Frame, source_conf: str | dict[str, Any]) -> None:
+        """Take this frame's features with ``conf`` from ``source``'s with ``source_conf`` (the same pixels, at
+        least as large; the query as given, ``raw``, whose keypoints move into these pixels through the cameras)
+        instead of extracting them: those an extraction with ``conf`` would detect here
+        (:func:`~..features.sift_subset`; both confs SIFT, see :func:`~..features.sift_subset_applies`)."""
+        self.feature_sources[json.dumps(conf, sort_keys=True)] = (source, source_conf)
+
+    def from_raw(self, features: Features) -> Features:
+        """``features`` of the query as given (``raw``) with their keypoints moved into this frame's pixels through
+        the cameras, those that land inside it (scales and descriptors as they are: distortion changes them little
+        over a keypoint's extent)."""
+        rays = self.raw.camera.cam_from_img(np.asarray(features.keypoints, dtype=np.float64))
+        points = self.camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], axis=1),
+                                          check_cheirality=False)
+        inside = np.flatnonzero(np.isfinite(points).all(axis=1) & (points >= 0).all(axis=1)
+                                & (points < np.array(self.size)).all(axis=1))
+        return dataclasses.replace(
+            features, keypoints=points[inside].astype(np.float32), scores=features.scores[inside],
+            descriptors=features.descriptors[inside], image_size=self.size,
+            scales=None if features.scales is None else features.scales[inside],
+            oris=None if features.oris is None else features.oris[inside])
 
     def raw_pixels(self, points: np.ndarray) -> np.ndarray:
         """Pixels [M, 2] of this frame moved into those of the query as given (``raw``), through the cameras."""

@@ -24,7 +24,7 @@ import pycolmap
 
 from .. import logger
 from ..errors import InputError
-from ..features import resolve_conf, reuse_dense_passes
+from ..features import resolve_conf, reuse_dense_passes, sift_subset_applies
 from ..io import as_rigid, atomic_write, matrix_from_rigid, rigid_from_matrix, scaled_size
 from ..mapping import SplatMap
 from ..submaps import MapViews, Submap, load_submaps
@@ -233,6 +233,19 @@ class Localizer:
         info = {"method": retrieval.method, "reason": retrieval.reason, "timings": retrieval.timings}
         return [PoseCandidate.from_coarse(c, retrieval.method) for c in retrieval], info
 
+    def shares_query_sift(self, frame: Frame) -> bool:
+        """Whether the matcher takes the query's SIFT from the photo finish's (``finish.shared_sift``): the finish
+        runs (photos, pnp, the mapping photos at hand), both feature confs are SIFT of one detector
+        (:func:`~..features.sift_subset_applies`), and the finish's extraction (from the query as given) is at least
+        as large as the matcher's."""
+        c = self.conf
+        if not (c.finish.shared_sift and c.photos > 0 and c.refine == "pnp"
+                and sift_subset_applies(c.finish_features, c.feature_conf)):
+            return False
+        finish = scaled_size(*frame.raw.size, resolve_conf(c.finish_features)["extractor"]["resize_max"])
+        matcher = scaled_size(*frame.size, resolve_conf(c.feature_conf)["extractor"]["resize_max"])
+        return max(finish) >= max(matcher) and not isinstance(self.reference_photos, str)
+
     def filter(self, frame: Frame, candidates: list[PoseCandidate]) -> list[int]:
         """Score and mark the candidates (``psnr``, ``kept``); return all indices, best PSNR first (retrieval order
         without the filter)."""
@@ -380,6 +393,8 @@ class Localizer:
         if np.asarray(image).dtype == np.uint8:
             image = np.asarray(image, dtype=np.float32) / 255.0
         frame = Frame.from_query(image, camera, self.max_side)
+        if self.shares_query_sift(frame):
+            frame.take_features(self.conf.feature_conf, frame.raw, self.conf.finish_features)
         timings: dict[str, float] = {}
         if coarse is not None:
             candidates = [PoseCandidate.from_coarse(c, "given") for c in coarse][: self.conf.topk]
