@@ -193,18 +193,18 @@ def sift_subset(features: Features, conf: Conf, image_size: tuple[int, int]) -> 
     section = resolve_conf(conf)["extractor"]
     width, height = image_size
     factors = np.array([width / features.image_size[0], height / features.image_size[1]], np.float32)
+    scales = features.scales * float(factors.mean())
     side = max(width, height)
     resize = section["resize_max"] / side if section["resize_max"] is not None and side > section["resize_max"] else 1
     layers = section["n_octave_layers"]
     finest = section["sigma"] * 2 ** (0.5 / layers) * (1 - 1e-3)  # OpenCV's float round-off at the bound
-    keep = np.flatnonzero((features.scales * float(factors.mean()) * resize >= finest)
-                          & (features.scores * layers >= section["contrast_threshold"]))
+    keep = np.flatnonzero((scales * resize >= finest) & (features.scores * layers >= section["contrast_threshold"]))
     count = section["max_keypoints"]
     if count is not None and 0 < count < len(keep):
         keep = keep[np.argsort(-features.scores[keep], kind="stable")[:count]]
     return Features(keypoints=(features.keypoints[keep] * factors).astype(np.float32), scores=features.scores[keep],
                     descriptors=features.descriptors[keep], image_size=(width, height),
-                    scales=features.scales[keep] * float(factors.mean()), oris=features.oris[keep],
+                    scales=scales[keep], oris=features.oris[keep],
                     extractor=features.extractor)
 
 
