@@ -15,6 +15,8 @@ of each stage.
 A map of at most the localizer's default ``every_submap_limit`` submaps (three times its ``topk``) trains no retrieval
 model: the localizer makes every submap a candidate there, ranked by the PSNR filter from the renders this command
 makes (``--train-retrieval`` trains one anyway, for a localizer that ranks by retrieval or for ``sgloc pairs``).
+The identities are what that model learns from: a build that trains none trains splats without them (``--set
+identity=true`` keeps them), its submap count planned from the selected images' poses before training.
 """
 
 from __future__ import annotations
@@ -25,19 +27,48 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from . import logger, mapping
 from .conf import add_conf_arguments, conf_from_args
 from .errors import InputError
+from .io import load_reconstruction, matrix_from_rigid
 from .localization import PHOTOS_PRESET, Localizer, LocalizerConf
 from .localization import make_conf as make_localizer_conf
 from .mapping.config import PRESETS
+from .mapping.dataset import select_images
 from .mapping.pipeline import default_preset, lock_map_dir
 from .mapping.splat_map import MAP_JSON, REBUILD, map_problem, read_map_info
 from .retrieval import make_retrieval_conf, train_retrieval
 from .retrieval.storage import INFO as RETRIEVAL_INFO
 from .retrieval.storage import RETRIEVAL_DIR
-from .submaps import build_submaps, load_submaps, make_submap_conf
+from .submaps import SubmapConf, build_submaps, load_submaps, make_submap_conf, sample_submap_views
 from .submaps.storage import SUBMAPS_DIR, SUBMAPS_JSON
+
+
+def trains_identities(colmap: str | Path, every: int | None, image_list: str | Path | None,
+                      preset: str | dict | None, submap_conf: SubmapConf, train_retrieval_model: bool | None,
+                      limit: int, mapping_overrides: dict[str, Any]) -> bool:
+    """Whether the splats train identities: as set (``identity`` in the overrides or a preset dict), else where the
+    build trains a retrieval model, the only stage that reads them (the localizer takes every submap of a map of at
+    most ``limit`` submaps; their count follows from the selected images' poses before any training).
+
+    Raises:
+        InputError: an unreadable model, a bad image selection, or cameras all at one place.
+    """
+    for given in (mapping_overrides, preset if isinstance(preset, dict) else {}):
+        if "identity" in given:
+            return bool(given["identity"])
+    if train_retrieval_model is not None:
+        return train_retrieval_model
+    selected = select_images(load_reconstruction(colmap), every, image_list)
+    chosen, _ = sample_submap_views(np.array([matrix_from_rigid(im.cam_from_world()) for im in selected]),
+                                    submap_conf, Path(colmap))
+    if len(chosen) > limit:
+        return True
+    logger.info(f"{len(chosen)} submaps planned, at most the localizer's every_submap_limit ({limit}): no retrieval "
+                "model, so the splats train no identities (--train-retrieval or --set identity=true trains them)")
+    return False
 
 
 def main(
@@ -92,10 +123,14 @@ def main(
             nonlocal clock
             seconds[stage], clock = round(time.perf_counter() - clock, 2), time.perf_counter()
 
+        limit = LocalizerConf().every_submap_limit
         if mapped:
             logger.info(f"{out / MAP_JSON} exists: mapping done, resuming after it")
             info = read_map_info(out)
         else:
+            if not trains_identities(colmap, every, image_list, preset, submap_conf, train_retrieval_model, limit,
+                                     mapping_overrides):
+                mapping_overrides = {**mapping_overrides, "identity": False}
             info = mapping.main(colmap, images, out, preset, max_side, iterations, every, image_list, seed, resume,
                                 overwrite, **mapping_overrides)
         lap("splats")
@@ -105,7 +140,6 @@ def main(
         num_submaps = len(load_submaps(out) if keep_submaps else build_submaps(out, submap_conf))
         lap("submaps")
         retrieval_info = None
-        limit = LocalizerConf().every_submap_limit
         if train_retrieval_model is None and num_submaps <= limit:
             logger.info(f"{num_submaps} submaps, at most the localizer's every_submap_limit ({limit}): every one is "
                         "a candidate, no retrieval model to train (--train-retrieval trains one)")
@@ -155,8 +189,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="stop after the submaps (no semantic retrieval model: retrieval ranks by global "
                           "features)")
     training.add_argument("--train-retrieval", action="store_true",
-                          help="train the retrieval model also on a map of at most the localizer's default "
-                          "every_submap_limit submaps (where the localizer takes every submap)")
+                          help="train the retrieval model (and the identities it learns from) also on a map of at "
+                          "most the localizer's default every_submap_limit submaps (where the localizer takes every "
+                          "submap)")
 
 
 def run_from_args(args: argparse.Namespace) -> dict[str, Any]:

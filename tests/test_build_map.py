@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 import pytest
 
@@ -16,12 +18,12 @@ import sgloc_colmap.mapping.trainer as trainer_module
 from data_tools import triangulation
 from sgloc_colmap.cli import main as cli_main
 from sgloc_colmap.errors import InputError
-from sgloc_colmap.io import load_image, load_reconstruction, read_logs, write_image_list
+from sgloc_colmap.io import load_image, load_reconstruction, matrix_from_rigid, read_logs, write_image_list
 from sgloc_colmap.localization import Localizer
 from sgloc_colmap.localization.localizer import EVERY_SUBMAP
 from sgloc_colmap.mapping import FORMAT_VERSION
 from sgloc_colmap.retrieval import SemanticRetriever
-from sgloc_colmap.submaps import load_submaps
+from sgloc_colmap.submaps import load_submaps, make_submap_conf, sample_submap_views
 
 from .scenes.project import FAST, gt_mask_builder
 
@@ -166,3 +168,47 @@ def test_a_map_of_few_submaps_trains_no_model_and_localizes_from_every_submap(
     assert ranked.retrieval["method"] == "global" and len(ranked.candidates) == 1
     # up to three times topk by default: every submap
     assert Localizer(out, {"topk": max(1, -(-len(localizer.submaps) // 3))}).takes_every_submap
+
+
+def test_a_build_that_trains_no_model_trains_no_identities(mapping_project: dict, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           caplog: pytest.LogCaptureFixture) -> None:
+    out = tmp_path / "map"
+    monkeypatch.setattr(trainer_module, "build_instance_masks", lambda *a, **k: pytest.fail("built instance masks"))
+    with caplog.at_level(logging.INFO, logger="sgloc_colmap"):
+        result = build_map.main(mapping_project["colmap"], mapping_project["images"], out, preset="cpu", seed=1,
+                                submaps={"interval": 0.5}, **FAST)
+    # the submaps planned from the poses before training are those the submaps stage cut from the map
+    planned = re.search(r"(\d+) submaps planned", caplog.text)
+    assert planned and int(planned.group(1)) == result["num_submaps"] == len(load_submaps(out))
+    assert result["map"]["configuration"]["identity"] is False and result["map"]["instances"]["count"] == 0
+    assert result["retrieval"] is None and all(not s.instances for s in load_submaps(out))
+    assert "no Gaussians with an instance" not in caplog.text  # said as what it is, not warned about
+    found = Localizer(out).localize(*_first_view(mapping_project, result))  # every submap a candidate, as before
+    assert found.retrieval["method"] == EVERY_SUBMAP and len(found.candidates) == result["num_submaps"]
+    # a model asked for later needs the identities: said before any work, with what to do
+    with pytest.raises(InputError, match=r"without identities.*--overwrite --train-retrieval"):
+        build_map.train_retrieval(out, SMALL_RETRIEVAL)
+
+
+def test_identities_follow_the_retrieval_model_unless_set(mapping_project: dict,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    def trains(train: bool | None = None, limit: int = 30, overrides: dict | None = None, preset=None) -> bool:
+        return build_map.trains_identities(mapping_project["colmap"], None, None, preset,
+                                           make_submap_conf({"interval": 0.5}), train, limit, overrides or {})
+    planned = len(sample_submap_views(
+        np.array([matrix_from_rigid(im.cam_from_world())
+                  for im in load_reconstruction(mapping_project["colmap"]).images.values()]),
+        make_submap_conf({"interval": 0.5}), Path("model"))[0])
+    assert not trains() and not trains(limit=planned) and trains(limit=planned - 1)
+    assert trains(True) and not trains(False)
+    assert trains(overrides={"identity": True}) and trains(preset={"identity": True})
+    assert not trains(True, overrides={"identity": False})
+    monkeypatch.setattr(build_map, "load_reconstruction", lambda *a: pytest.fail("read the model"))
+    assert trains(True)  # nothing to plan when it is decided
+
+
+def _first_view(mapping_project: dict, result: dict) -> tuple:
+    name = result["map"]["images"]["train"][0]
+    image = load_reconstruction(mapping_project["colmap"]).find_image_with_name(name)
+    return load_image(Path(mapping_project["images"]) / name, image.camera)

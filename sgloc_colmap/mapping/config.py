@@ -92,7 +92,8 @@ class MappingConf:
     max_gaussians: int = doc_field(3_000_000, "budget: densification never exceeds it.")
     # Identities (Gaussian Grouping)
     identity: bool = doc_field(True, "train an identity encoding per Gaussian (Gaussian Grouping) for the instances "
-                               "that semantic retrieval needs.")
+                               "that semantic retrieval needs (`sgloc map` leaves it out where it trains no "
+                               "retrieval model, unless set).")
     identity_dim: int = doc_field(16, "length of each Gaussian's identity encoding.")
     identity_from_fraction: float = doc_field(0.0, "fraction of the iterations after which the masks are built and "
                                               "the identities trained.")

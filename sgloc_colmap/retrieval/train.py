@@ -174,12 +174,17 @@ def train_retrieval(map_dir: str | Path, conf: RetrievalConf | dict | None = Non
     Returns:
         The contents of ``MAP_DIR/retrieval/retrieval.json`` (configuration and training statistics).
     Raises:
-        InputError: no map or submaps, missing images, unusable configuration, or no view/submap pair to train on.
+        InputError: no map or submaps, a map without identities, missing images, unusable configuration, or no
+            view/submap pair to train on.
     """
     start = time.perf_counter()
     conf = make_retrieval_conf(conf)
     map_dir = Path(map_dir)
     views = MapViews(map_dir, image_dir)
+    if not views.info.get("configuration", {}).get("identity", True):
+        raise InputError("the map was trained without identities, the instances this model learns from (`sgloc map` "
+                         "leaves them out where it trains no model): build it again with --overwrite "
+                         "--train-retrieval", map_dir)
     submaps = load_submaps(map_dir)
     segmenter_full, encoder_full = segmenter_conf(conf, views.info), resolve_encoder_conf(conf.encoder)
     encoder = make_encoder(encoder_full)

@@ -28,11 +28,11 @@ __all__ = [
     "FORMAT_VERSION", "MapView", "MapViews", "Submap", "SubmapConf", "SubmapInstance", "add_arguments",
     "alike_membership", "assign_to_cubes", "assign_to_submaps", "build_submaps", "camera_centre", "camera_extent",
     "cube_membership", "heading_angles", "load_submaps", "main", "make_submap_conf", "read_map_info",
-    "read_submaps_info", "run_from_args", "sample_poses", "sample_positions", "viewing_direction", "views_by_proximity",
-    "write_submaps",
+    "read_submaps_info", "run_from_args", "sample_poses", "sample_positions", "sample_submap_views",
+    "viewing_direction", "views_by_proximity", "write_submaps",
 ]
 
-_BUILD = ("add_arguments", "build_submaps", "main", "run_from_args")
+_BUILD = ("add_arguments", "build_submaps", "main", "run_from_args", "sample_submap_views")
 
 
 def __getattr__(name: str) -> Any:

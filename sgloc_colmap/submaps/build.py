@@ -25,7 +25,7 @@ from .. import logger
 from ..errors import InputError
 from ..io import check_writable, intrinsics_matrix
 from .config import SubmapConf, make_submap_conf
-from .sampling import camera_extent, cube_membership, sample_poses, viewing_direction
+from .sampling import camera_centre, camera_extent, cube_membership, sample_poses, viewing_direction
 from .storage import SUBMAPS_DIR, SUBMAPS_JSON, load_submaps, write_submaps
 from .submap import Submap, SubmapInstance
 from .views import MapView, MapViews
@@ -94,6 +94,27 @@ def submap_instances(view: MapView, context: float, gaussians: dict[str, np.ndar
     return instances
 
 
+def sample_submap_views(cams_from_world: np.ndarray, conf: SubmapConf, source: Path) -> tuple[np.ndarray, float]:
+    """The mapping views that centre a submap, from their poses alone (a build plans with it before training).
+
+    Args:
+        cams_from_world: [N, 4, 4] the mapping views' poses, in name order; source: the file or folder they come from
+            (named in the error).
+    Returns:
+        [S] increasing indices of the sampled views, and the interval in metres they were sampled at.
+    Raises:
+        InputError: the cameras are all at one place and ``conf.interval`` is not given.
+    """
+    poses = np.asarray(cams_from_world, dtype=np.float64).reshape(-1, 4, 4)
+    centres = np.array([camera_centre(pose) for pose in poses]).reshape(-1, 3)
+    interval = conf.interval or camera_extent(centres) / conf.interval_divisions
+    if not interval > 0:
+        raise InputError("all mapping cameras are at one place: give the submap interval explicitly (--interval)",
+                         source)
+    directions = np.array([viewing_direction(pose) for pose in poses]).reshape(-1, 3)
+    return sample_poses(centres, directions, interval, conf.heading_interval), float(interval)
+
+
 def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) -> list[Submap]:
     """Build and store the submaps of a map directory (replacing any stored before).
 
@@ -107,23 +128,22 @@ def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) ->
     """
     start = time.perf_counter()
     map_dir, conf = Path(map_dir), make_submap_conf(conf)
-    views = MapViews(map_dir).views
+    map_views = MapViews(map_dir)
+    views = map_views.views
     check_writable(map_dir / SUBMAPS_DIR / SUBMAPS_JSON, "submaps folder")
+    poses = np.array([v.cam_from_world for v in views])
     centres = np.array([v.center for v in views])
-    extent = camera_extent(centres)
-    interval = conf.interval or extent / conf.interval_divisions
-    if not interval > 0:
-        raise InputError("all mapping cameras are at one place: give the submap interval explicitly (--interval)",
-                         map_dir)
+    chosen, interval = sample_submap_views(poses, conf, map_dir)
     side = conf.side or conf.side_intervals * interval
     gaussians = map_gaussians(map_dir)
     keep = (gaussians["ids"] > 0) & (gaussians["opacities"] >= conf.min_opacity)
     gaussians = {k: v[keep] for k, v in gaussians.items()}
-    if not keep.any():
+    if not map_views.info.get("configuration", {}).get("identity", True):
+        logger.info(f"{map_dir}: the map was trained without identities: its submaps hold no instances")
+    elif not keep.any():
         logger.warning(f"{map_dir}: the map has no Gaussians with an instance: every submap is empty and semantic "
                        "retrieval will fall back to global descriptors")
-    directions = np.array([viewing_direction(v.cam_from_world) for v in views])
-    sampled = [views[i] for i in sample_poses(centres, directions, interval, conf.heading_interval)]
+    sampled = [views[i] for i in chosen]
     depth = median_view_depth(sampled, gaussians["means"])
     context = conf.context or max(side, conf.context_depths * depth if depth else side)
     submaps = []
@@ -135,7 +155,7 @@ def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) ->
         logger.warning(f"{len(empty)} of {len(submaps)} submaps have no instances (ids {empty[:10]}"
                        f"{'...' if len(empty) > 10 else ''}): semantic retrieval ranks them by global descriptors")
     info = {"configuration": dataclasses.asdict(conf), "interval": interval, "side": side, "context": context,
-            "camera_extent": extent, "median_view_depth": depth, "num_views": len(views)}
+            "camera_extent": camera_extent(centres), "median_view_depth": depth, "num_views": len(views)}
     write_submaps(map_dir, submaps, info)
     counts = [len(s.instances) for s in submaps]
     logger.info(f"Wrote {len(submaps)} submaps (interval {interval:.3f} m, region side {side:.3f} m, context side "
