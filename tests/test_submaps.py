@@ -32,6 +32,7 @@ from sgloc_colmap.submaps import (
     run_from_args,
     sample_poses,
     sample_positions,
+    sample_submap_views,
     viewing_direction,
 )
 from sgloc_colmap.submaps.build import in_view
@@ -88,6 +89,22 @@ def test_heading_sampling() -> None:
     near = np.linalg.norm(centres[:, None] - centres[kept][None], axis=-1) < 0.5
     assert np.all((near & (heading_angles(directions, directions[kept]) < 45.0)).any(axis=1))
     assert len(kept) > len(sample_positions(centres, 0.5))
+
+
+def test_submap_views_from_the_poses_alone() -> None:
+    """What a build plans before training: the views sampled as `sgloc submaps` samples them, from poses alone; cameras
+    all at one place need an explicit interval, said with the file they come from."""
+    poses = np.array([camera_pose(x, yaw) for x, yaw in [(0, 0), (0.2, 0), (1.0, 0), (1.1, np.pi), (2.5, 0)]])
+    chosen, interval = sample_submap_views(poses, make_submap_conf({"interval": 0.5}), Path("sparse"))
+    np.testing.assert_array_equal(chosen, [0, 2, 3, 4])  # 0.2 m from the first; 1.1 m looks the other way
+    assert interval == 0.5
+    centres = np.array([[x, 0.0, 0.0] for x in (0, 0.2, 1.0, 1.1, 2.5)])
+    directions = np.array([viewing_direction(pose) for pose in poses])
+    np.testing.assert_array_equal(chosen, sample_poses(centres, directions, 0.5, 60.0))
+    _, interval = sample_submap_views(poses, make_submap_conf(), Path("sparse"))
+    assert interval == pytest.approx(camera_extent(centres) / 8)
+    with pytest.raises(InputError, match=r"sparse: all mapping cameras are at one place.*--interval"):
+        sample_submap_views(poses[[0, 0, 0]], make_submap_conf(), Path("sparse"))
 
 
 def test_assign_to_submaps_and_alike() -> None:
