@@ -18,7 +18,14 @@ import sgloc_colmap.mapping.trainer as trainer_module
 from data_tools import triangulation
 from sgloc_colmap.cli import main as cli_main
 from sgloc_colmap.errors import InputError
-from sgloc_colmap.io import load_image, load_reconstruction, matrix_from_rigid, read_logs, write_image_list
+from sgloc_colmap.io import (
+    load_image,
+    load_reconstruction,
+    matrix_from_rigid,
+    read_logs,
+    registered_images,
+    write_image_list,
+)
 from sgloc_colmap.localization import Localizer
 from sgloc_colmap.localization.localizer import EVERY_SUBMAP
 from sgloc_colmap.mapping import FORMAT_VERSION
@@ -196,9 +203,9 @@ def test_identities_follow_the_retrieval_model_unless_set(mapping_project: dict,
     def trains(train: bool | None = None, limit: int = 30, overrides: dict | None = None, preset=None) -> bool:
         return build_map.trains_identities(mapping_project["colmap"], None, None, preset,
                                            make_submap_conf({"interval": 0.5}), train, limit, overrides or {})
-    planned = len(sample_submap_views(
+    planned = len(sample_submap_views(  # the mapping images in name order, as the submaps stage samples them
         np.array([matrix_from_rigid(im.cam_from_world())
-                  for im in load_reconstruction(mapping_project["colmap"]).images.values()]),
+                  for im in registered_images(load_reconstruction(mapping_project["colmap"]))]),
         make_submap_conf({"interval": 0.5}), Path("model"))[0])
     assert not trains() and not trains(limit=planned) and trains(limit=planned - 1)
     assert trains(True) and not trains(False)

@@ -131,9 +131,7 @@ def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) ->
     map_views = MapViews(map_dir)
     views = map_views.views
     check_writable(map_dir / SUBMAPS_DIR / SUBMAPS_JSON, "submaps folder")
-    poses = np.array([v.cam_from_world for v in views])
-    centres = np.array([v.center for v in views])
-    chosen, interval = sample_submap_views(poses, conf, map_dir)
+    chosen, interval = sample_submap_views(np.array([v.cam_from_world for v in views]), conf, map_dir)
     side = conf.side or conf.side_intervals * interval
     gaussians = map_gaussians(map_dir)
     keep = (gaussians["ids"] > 0) & (gaussians["opacities"] >= conf.min_opacity)
@@ -155,7 +153,8 @@ def build_submaps(map_dir: str | Path, conf: SubmapConf | dict | None = None) ->
         logger.warning(f"{len(empty)} of {len(submaps)} submaps have no instances (ids {empty[:10]}"
                        f"{'...' if len(empty) > 10 else ''}): semantic retrieval ranks them by global descriptors")
     info = {"configuration": dataclasses.asdict(conf), "interval": interval, "side": side, "context": context,
-            "camera_extent": camera_extent(centres), "median_view_depth": depth, "num_views": len(views)}
+            "camera_extent": camera_extent(np.array([v.center for v in views])), "median_view_depth": depth,
+            "num_views": len(views)}
     write_submaps(map_dir, submaps, info)
     counts = [len(s.instances) for s in submaps]
     logger.info(f"Wrote {len(submaps)} submaps (interval {interval:.3f} m, region side {side:.3f} m, context side "
