@@ -395,3 +395,27 @@ def test_match_features_checks_and_edge_cases():
     assert api._load("matcher", resolve_conf("sift")["matcher"], torch.device("cpu")) is api._load(
         "matcher", resolve_conf("sift")["matcher"], torch.device("cpu")
     )
+
+
+@pytest.mark.parametrize("conf", [
+    "sift-dense",
+    {"preset": "sift", "matcher": {"mutual": False}},
+    "sift+adalam",
+])
+def test_matches_to_wanted_keypoints_are_those_of_the_whole_matching(herzjesu, conf):
+    """``wanted1`` (the photo finish: the keypoints with a 3D point) returns exactly the whole matching's matches
+    to those keypoints, with their scores; the mutual nearest-neighbour matcher computes them without the whole
+    distance matrix."""
+    feats0, feats1 = extract(herzjesu["image0"], "sift-dense"), extract(herzjesu["image1"], "sift-dense")
+    wanted = np.random.default_rng(0).random(len(feats1)) < 0.15
+    full, full_scores = match_features(feats0, feats1, conf)
+    keep = wanted[full[:, 1]]
+    matches, scores = match_features(feats0, feats1, conf, wanted1=wanted)
+    assert keep.sum() > 50
+    order = np.lexsort(matches.T[::-1])
+    np.testing.assert_array_equal(matches[order], full[keep][np.lexsort(full[keep].T[::-1])])
+    np.testing.assert_allclose(scores[order], full_scores[keep][np.lexsort(full[keep].T[::-1])], atol=1e-6)
+    none, _ = match_features(feats0, feats1, conf, wanted1=np.zeros(len(feats1), bool))
+    assert none.shape == (0, 2)
+    with pytest.raises(ValueError, match="wanted1 has shape"):
+        match_features(feats0, feats1, conf, wanted1=wanted[:-1])

@@ -455,12 +455,14 @@ def test_photo_finish_by_the_feature_matcher(room_map, splat_map, tmp_path, monk
     seen = []
     real = photos_module.match_features
     monkeypatch.setattr(photos_module, "match_features",
-                        lambda query_features, ref, conf: seen.append(len(ref)) or real(query_features, ref, conf))
+                        lambda query_features, ref, conf, wanted1: seen.append(len(wanted1) == len(ref)) or real(
+                            query_features, ref, conf, wanted1=wanted1))
     localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2,
                                      "finish": {"retrieved": 0, "features": PHOTO_FEATURES, "matching": "matcher"}},
                           source_model=model_dir, source_images=images)
     out = localizer.localize(image, camera(), coarse=coarse)
-    assert out.success and out.best.photos["accepted"] and len(seen) == 2  # one matcher call per photo
+    # one matcher call per photo, for its keypoints with a 3D point
+    assert out.success and out.best.photos["accepted"] and seen == [True, True]
     t, r = errors(matrix_from_rigid(out.cam_from_world), gt)
     assert t < 0.02 and r < 0.44
 
@@ -477,7 +479,8 @@ def test_the_fallback_finishes_match_each_photo_once(room_map, splat_map, tmp_pa
     calls, thresholds = [], []
     real, real_pose = photos_module.match_features, photos_module.estimate_pose
     monkeypatch.setattr(photos_module, "match_features",
-                        lambda query_features, ref, conf: calls.append(1) or real(query_features, ref, conf))
+                        lambda query_features, ref, conf, **kw: calls.append(1) or real(query_features, ref, conf,
+                                                                                        **kw))
     monkeypatch.setattr(photos_module, "estimate_pose", lambda points2D, points3D, cam, max_error: thresholds.append(
         max_error) or real_pose(points2D, points3D, cam, max_error))
     localizer = Localizer(room_map, {"preset": "pnp+photos", "photos": 2,

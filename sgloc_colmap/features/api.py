@@ -19,6 +19,7 @@ import torch
 
 from .. import logger
 from .conf import DEFAULT_CONF, EXTRACTORS, MATCHERS, resolve_conf
+from .matchers import NearestNeighborMatcher
 from .weights import weights_version
 
 Conf = str | Mapping[str, Any] | None
@@ -222,15 +223,19 @@ def _to_matcher_input(feats: Features, device: torch.device) -> dict[str, torch.
 
 
 def match_features(
-    feats0: Features, feats1: Features, conf: Conf = DEFAULT_CONF, device: torch.device | str | None = None
+    feats0: Features, feats1: Features, conf: Conf = DEFAULT_CONF, device: torch.device | str | None = None,
+    wanted1: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Match two feature sets (from :func:`extract` with the same conf).
+    """Match two feature sets (from :func:`extract` with the same conf); ``wanted1`` ``(N1,)`` bool: only the
+    matches to these keypoints of ``feats1``, the same ones as without it (e.g. those with a 3D point; the
+    nearest-neighbour matcher then computes only what they need, the others filter their matches).
 
     Returns:
         ``matches`` ``(M, 2)`` int64 indices into ``feats0`` / ``feats1`` and ``scores`` ``(M,)`` float32.
 
     Raises:
-        ValueError: the descriptors differ in dimension, or the conf's LightGlue was trained for other features.
+        ValueError: the descriptors differ in dimension, the conf's LightGlue was trained for other features, or
+            ``wanted1`` is not one flag per keypoint of ``feats1``.
     """
     section = resolve_conf(conf)["matcher"]
     if feats0.descriptors.shape[1:] != feats1.descriptors.shape[1:]:
@@ -244,10 +249,20 @@ def match_features(
                     f"LightGlue weights {section['weights']!r} do not fit {feats.extractor!r} features; "
                     f"match with the conf the features were extracted with"
                 )
+    if wanted1 is not None and np.shape(wanted1) != (len(feats1.keypoints),):
+        raise ValueError(f"wanted1 has shape {np.shape(wanted1)}, not ({len(feats1.keypoints)},)")
     dev = _device(device)
     matcher = _load("matcher", section, dev)
     with torch.inference_mode():
-        matches, scores = matcher(_to_matcher_input(feats0, dev), _to_matcher_input(feats1, dev))
+        inputs = _to_matcher_input(feats0, dev), _to_matcher_input(feats1, dev)
+        wanted = None if wanted1 is None else torch.as_tensor(np.asarray(wanted1, bool), device=dev)
+        if isinstance(matcher, NearestNeighborMatcher):
+            matches, scores = matcher(*inputs, wanted1=wanted)
+        else:
+            matches, scores = matcher(*inputs)
+            if wanted is not None:
+                keep = wanted[matches[:, 1]]
+                matches, scores = matches[keep], scores[keep]
     return matches.cpu().numpy().astype(np.int64).reshape(-1, 2), scores.cpu().numpy().astype(np.float32)
 
 

@@ -115,12 +115,26 @@ class NearestNeighborMatcher(nn.Module):
         super().__init__()
         self.conf = conf
 
-    def forward(self, feats0: Feats, feats1: Feats) -> tuple[torch.Tensor, torch.Tensor]:
-        """Match two feature sets; see the module docstring."""
+    def forward(self, feats0: Feats, feats1: Feats, wanted1: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Match two feature sets; see the module docstring. ``wanted1`` ``(N1,)`` bool: return only the matches to
+        these keypoints of ``feats1``, the same ones as without it. With the mutual check, a match to a wanted
+        keypoint starts from the query keypoint nearest to it, so only the distances to the wanted keypoints and
+        those from their nearest keypoints are computed."""
         desc0, desc1 = feats0["descriptors"], feats1["descriptors"]
         if len(desc0) == 0 or len(desc1) == 0:
             return _empty(desc0.device)
-        dist = torch.cdist(desc0, desc1)
+        rows = nearest_row = None
+        if wanted1 is not None and self.conf["mutual"]:
+            wanted = wanted1.nonzero()[:, 0]
+            if len(wanted) == 0:
+                return _empty(desc0.device)
+            nearest_row = torch.full((len(desc1),), -1, dtype=torch.long, device=desc1.device)
+            nearest_row[wanted] = torch.cdist(desc0, desc1[wanted]).argmin(0)
+            rows = nearest_row[wanted].unique()
+            dist = torch.cdist(desc0[rows], desc1)
+        else:
+            dist = torch.cdist(desc0, desc1)
         best = dist.topk(min(2, len(desc1)), dim=1, largest=False)
         nn01 = best.indices[:, 0]
         ratio = (
@@ -131,10 +145,15 @@ class NearestNeighborMatcher(nn.Module):
         keep = torch.ones_like(nn01, dtype=torch.bool)
         if self.conf["ratio_threshold"] is not None:
             keep &= ratio <= self.conf["ratio_threshold"]
-        if self.conf["mutual"]:  # the nearest of its nearest too: a column's minimum is cheaper than its argmin
+        if rows is not None:  # the nearest of its nearest, by index: both distances come from different products
+            keep &= nearest_row[nn01] == rows
+        elif self.conf["mutual"]:  # the nearest of its nearest too: a column's minimum is cheaper than its argmin
             keep &= best.values[:, 0] <= dist.amin(0)[nn01]
+        if wanted1 is not None:
+            keep &= wanted1[nn01]
         idx0 = keep.nonzero()[:, 0]
-        return torch.stack([idx0, nn01[idx0]], -1), (1.0 - ratio[idx0]).float()
+        matched0 = idx0 if rows is None else rows[idx0]
+        return torch.stack([matched0, nn01[idx0]], -1), (1.0 - ratio[idx0]).float()
 
 
 class AdalamMatcher(nn.Module):

@@ -305,7 +305,8 @@ class ReferencePhotos:
 @dataclass
 class PhotoResult:
     """Outcome of the finish: ``cam_from_world`` [4, 4] (None when it found no pose), PnP inliers over the 2D-3D
-    matches (``inlier_mask`` [M]), the photos matched, raw matches, 2D-3D matches, whether the pose was accepted
+    matches (``inlier_mask`` [M]), the photos matched, their matches (guided: the candidate pairs within the
+    windows; the matcher: the matches to keypoints with a 3D point), 2D-3D matches, whether the pose was accepted
     and why not (``reason``), seconds per step."""
 
     cam_from_world: np.ndarray | None = None
@@ -329,19 +330,22 @@ def photo_correspondences(photos: ReferencePhotos, query_features: Features, cho
                           conf: LocalizerConf, matched: dict[str, np.ndarray] | None = None
                           ) -> tuple[np.ndarray, np.ndarray, int]:
     """The query's 2D-3D matches through the ``chosen`` photos: the query (``query_features``, full-resolution
-    pixels) matched with each photo, each match to a photo keypoint with a 3D point kept once per (query keypoint,
-    3D point) in the order found; ``matched``: each photo's matches [M, 2] by name, read where present and filled
-    where not (the same query's earlier calls). Returns (points2D [M, 2], points3D [M, 3], raw matches)."""
+    pixels) matched with each photo, only its matches to photo keypoints with a 3D point (``match_features``'s
+    ``wanted1``: those of the whole matching, at a fraction of its cost), each kept once per (query keypoint, 3D
+    point) in the order found; ``matched``: each photo's matches [M, 2] by name, read where present and filled
+    where not (the same query's earlier calls). Returns (points2D [M, 2], points3D [M, 3], matches with a 3D point
+    over the photos)."""
     pairs: dict[tuple[int, int], np.ndarray] = {}
     num_matches = 0
     matched = {} if matched is None else matched
     for image in chosen:
         ref = photos.features(image, conf.finish_features, conf.finish.association_px)
         if image.name not in matched:
-            matched[image.name] = match_features(query_features, ref.features, conf.finish_features)[0]
+            matched[image.name] = match_features(query_features, ref.features, conf.finish_features,
+                                                 wanted1=ref.point3D_ids >= 0)[0]
         matches = matched[image.name]
         num_matches += len(matches)
-        for q, r in matches[ref.point3D_ids[matches[:, 1]] >= 0].tolist():
+        for q, r in matches.tolist():
             pairs.setdefault((q, int(ref.point3D_ids[r])), ref.points3D[r])
     points2D = query_features.keypoints[[q for q, _ in pairs]].astype(np.float64).reshape(-1, 2)
     return points2D, np.array(list(pairs.values())).reshape(-1, 3), num_matches
