@@ -119,8 +119,8 @@ class NearestNeighborMatcher(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Match two feature sets; see the module docstring. ``wanted1`` ``(N1,)`` bool: return only the matches to
         these keypoints of ``feats1``, the same ones as without it. With the mutual check, a match to a wanted
-        keypoint starts from the query keypoint nearest to it, so only the distances to the wanted keypoints and
-        those from their nearest keypoints are computed."""
+        keypoint can only come from the keypoint of ``feats0`` nearest to it, so only the distances to the wanted
+        keypoints and those from their nearest ones are computed."""
         desc0, desc1 = feats0["descriptors"], feats1["descriptors"]
         if len(desc0) == 0 or len(desc1) == 0:
             return _empty(desc0.device)
