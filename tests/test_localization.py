@@ -584,6 +584,41 @@ def test_guided_matching_skips_look_alikes_within_the_window():
         make_conf({"finish": {"guided_ratio": 0.0}})
 
 
+def test_guided_matching_takes_the_matchers_ratio_test_in_the_photo():
+    """With a photo ratio (the guided finish's last pass), a pair whose photo keypoint has a look-alike elsewhere in
+    its photo (one without a 3D point, which the window never sees) is dropped, as the matcher's ratio test drops
+    it; a distinct one is kept; without it both are taken."""
+    from sgloc_colmap.features import Features
+    from sgloc_colmap.localization.photos import PhotoFeatures, guided_correspondences, photo_ratio_test
+
+    rng = np.random.default_rng(1)
+    unit = lambda v: (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)  # noqa: E731
+    a, b, c = unit(rng.normal(size=(3, 128)))
+    query = Features(np.array([[42.0, 50.0], [142.0, 50.0]], np.float32), np.ones(2, np.float32), np.stack([a, b]),
+                     (200, 100))
+    cam = pycolmap.Camera(model="PINHOLE", width=200, height=100, params=[100.0, 100.0, 100.0, 50.0])
+    points3D = np.array([[(42.0 - 100) / 100, 0.0, 1.0], [np.nan] * 3, [(142.0 - 100) / 100, 0.0, 1.0],
+                         [np.nan] * 3])
+    photo = Features(np.zeros((4, 2), np.float32), np.ones(4, np.float32),
+                     np.stack([unit(a + 0.05 * c), unit(a - 0.05 * c), b, c]), (200, 100))
+    ref = PhotoFeatures(photo, np.array([0, -1, 1, -1]), points3D)
+
+    class Photos:
+        def features(self, image, conf, tolerance):
+            return ref
+
+    conf = make_conf()
+    for ratio, expected in ((0.9, [[142.0, 50.0]]), (None, [[42.0, 50.0], [142.0, 50.0]])):
+        points2D, _, _ = guided_correspondences(Photos(), query, [None], np.eye(4), cam, 6.0, conf, ratio)
+        np.testing.assert_allclose(sorted(points2D.tolist()), expected)
+    # the test itself: pair (query keypoint, photo keypoint with a 3D point, photo after photo)
+    np.testing.assert_array_equal(photo_ratio_test(query, [ref, ref], np.array([0, 1, 1, 0]), np.array([0, 1, 3, 2]),
+                                                   0.9), [False, True, True, False])
+    assert conf.finish.guided_photo_ratio == 0.9 and make_conf("pnp+photos-disk").finish.guided_photo_ratio is None
+    with pytest.raises(InputError, match="finish.guided_photo_ratio"):
+        make_conf({"finish": {"guided_photo_ratio": 1.5}})
+
+
 def test_photo_finish_model_is_triangulated_once_per_source_model(tmp_path, monkeypatch):
     """The finish's own model (its features' triangulation of the source poses) is made once per source model and
     feature conf, made again when the source model changes, and an interrupted run leaves no model behind."""

@@ -149,6 +149,12 @@ class FinishConf:
     guided_ratio: float = doc_field(0.8, "guided: the best keypoint's descriptor distance at most this times the "
                                     "second best's in the window (Lowe's ratio: repeated structure puts look-alikes "
                                     "side by side; 1: off).")
+    guided_photo_ratio: float | None = doc_field(0.9, "guided: the last pass keeps a pair only where the point's "
+                                                 "photo keypoint is the query keypoint's nearest among all that "
+                                                 "photo's keypoints, at most this times as far as the second "
+                                                 "nearest (the matcher's ratio test, which the window alone does "
+                                                 "not make: it drops points whose look-alikes repeat in the photo; "
+                                                 "None: off).")
     from_matcher_round: bool = doc_field(False, "finish from the pnp matcher round's pose, before any tracking "
                                          "round (the pnp rounds rendering nothing at query time); where that finish "
                                          "is rejected, the chosen candidate's tracking rounds run and it finishes "
@@ -285,6 +291,8 @@ class LocalizerConf(RenamedFields):
             raise InputError(f"finish.fallback_max_error must be in (0, 1), got {finish.fallback_max_error}")
         if not 0.0 < finish.guided_ratio <= 1.0:
             raise InputError(f"finish.guided_ratio must be in (0, 1], got {finish.guided_ratio}")
+        if finish.guided_photo_ratio is not None and not 0.0 < finish.guided_photo_ratio <= 1.0:
+            raise InputError(f"finish.guided_photo_ratio must be in (0, 1] or None, got {finish.guided_photo_ratio}")
         if not finish.guided_px or min(finish.guided_px) <= 0:
             raise InputError(f"finish.guided_px must be one or more windows > 0 px, got {finish.guided_px}")
         if finish.matching not in PHOTO_MATCHING:
@@ -309,7 +317,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the last one's pose)
     "pnp+photos-disk": {"refine": "pnp", "photos": 3, "features": "disk+lightglue",
                         "candidates": {"accept_inliers": 50}, "pnp": {"iterations": 3, "pool_rounds": 1},
-                        "finish": {"features": None, "guided_ratio": 0.9}},
+                        "finish": {"features": None, "guided_ratio": 0.9, "guided_photo_ratio": None}},
     "icomma": {"refine": "icomma"},
     "none": {"refine": "none"},
     "coarse": {"refine": "none", "filter": {"enabled": False}},  # retrieval's top-1 pose, no rendering at all

@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 import pycolmap
+import torch
 from scipy.spatial import cKDTree
 
 from .. import logger
@@ -353,7 +354,8 @@ def photo_correspondences(photos: ReferencePhotos, query_features: Features, cho
 
 def guided_correspondences(photos: ReferencePhotos, query_features: Features, chosen: Sequence[pycolmap.Image],
                            cam_from_world: np.ndarray, camera: pycolmap.Camera, window_px: float,
-                           conf: LocalizerConf) -> tuple[np.ndarray, np.ndarray, int]:
+                           conf: LocalizerConf, photo_ratio: float | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, int]:
     """The query's 2D-3D matches through the ``chosen`` photos, guided by a pose: each 3D point that a photo
     keypoint observes is projected into the query with ``cam_from_world`` [4, 4] and ``camera`` (the query's, any
     model) and takes, among the query keypoints within ``window_px`` of it, the one whose descriptor is most
@@ -361,10 +363,11 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     extractor's :data:`GUIDED_SIMILARITY`) and clearly closer than the second most similar there (descriptor
     distance ratio ``conf.finish.guided_ratio``); each query keypoint keeps its most similar point. A pose from the
     render rounds is right to a few pixels, so a small window replaces the matcher's attention over every keypoint
-    pair (milliseconds instead of a network pass per photo).
+    pair (milliseconds instead of a network pass per photo). With ``photo_ratio``, each pair must also pass the
+    matcher's ratio test in the point's photo (:func:`photo_ratio_test`).
     Returns (points2D [M, 2], points3D [M, 3], candidate pairs within the window)."""
-    refs = [photos.features(image, conf.finish_features, conf.finish.association_px).with_points()
-            for image in chosen]
+    full = [photos.features(image, conf.finish_features, conf.finish.association_px) for image in chosen]
+    refs = [ref.with_points() for ref in full]
     descriptors = np.concatenate([ref.features.descriptors for ref in refs])
     xyz = np.concatenate([ref.points3D for ref in refs])
     if not len(xyz) or not len(query_features):
@@ -393,9 +396,36 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     ok = (score >= least) & distinct
     # each query keypoint keeps its most similar point
     order = np.argsort(-score[ok], kind="stable")
-    keypoint, points3D = keypoint[ok][order], xyz[ok][order]
-    _, first = np.unique(keypoint, return_index=True)
-    return query_features.keypoints[keypoint[first]].astype(np.float64), points3D[first], int(within.sum())
+    row = np.flatnonzero(ok)[order]
+    _, first = np.unique(keypoint[row], return_index=True)
+    row = row[first]
+    if photo_ratio is not None:
+        row = row[photo_ratio_test(query_features, full, keypoint[row], row, photo_ratio)]
+    return query_features.keypoints[keypoint[row]].astype(np.float64), xyz[row], int(within.sum())
+
+
+def photo_ratio_test(query_features: Features, photos: Sequence[PhotoFeatures], keypoint: np.ndarray,
+                     row: np.ndarray, ratio: float) -> np.ndarray:
+    """Whether each pair of a query keypoint (``keypoint`` [M]) and a photo keypoint with a 3D point (``row`` [M]:
+    an index into the ``photos``' keypoints with a 3D point, photo after photo) passes the nearest-neighbour
+    matcher's ratio test in that photo: the photo keypoint is the query keypoint's nearest among all the photo's
+    keypoints, at most ``ratio`` times as far as the second nearest (unit descriptors: distances from cosine
+    similarities). Returns [M] bool."""
+    keep = np.zeros(len(keypoint), bool)
+    starts = np.cumsum([0] + [int((ref.point3D_ids >= 0).sum()) for ref in photos])
+    for i, ref in enumerate(photos):
+        pairs = np.flatnonzero((row >= starts[i]) & (row < starts[i + 1]))
+        descriptors = ref.features.descriptors
+        if not len(pairs) or len(descriptors) < 2:
+            keep[pairs] = len(descriptors) == 1
+            continue
+        own = np.flatnonzero(ref.point3D_ids >= 0)[row[pairs] - starts[i]]  # the pairs' keypoints in the photo
+        # torch's product: numpy's BLAS starts a second thread pool, whose spinning threads slow torch's after it
+        similarity = torch.from_numpy(query_features.descriptors[keypoint[pairs]]) @ torch.from_numpy(descriptors).T
+        best = similarity.topk(2, dim=1)
+        distance = torch.sqrt(torch.clamp(2 - 2 * best.values, min=0)).numpy()
+        keep[pairs] = (best.indices[:, 0].numpy() == own) & (distance[:, 0] <= ratio * distance[:, 1])
+    return keep
 
 
 def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
@@ -422,10 +452,12 @@ def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np
     guided = finish.matching == "guided" and max_change is not None
     pose, ret = cam_from_world, None
     # the matcher: one pass; guided: one pass per window, each around the pose of the one before
-    for window in finish.guided_px if guided else (None,):
-        if guided:
-            points2D, points3D, result.num_matches = guided_correspondences(photos, query_features, chosen, pose,
-                                                                            query.camera, window, conf)
+    windows = finish.guided_px if guided else (None,)
+    for pass_index, window in enumerate(windows):
+        if guided:  # the matcher's ratio test in the last pass, on the pairs its window leaves
+            photo_ratio = finish.guided_photo_ratio if pass_index == len(windows) - 1 else None
+            points2D, points3D, result.num_matches = guided_correspondences(
+                photos, query_features, chosen, pose, query.camera, window, conf, photo_ratio)
         else:
             matched = query.photo_matches.setdefault(conf_digest(conf.finish_features), {})
             points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf,
