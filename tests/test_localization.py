@@ -611,9 +611,9 @@ def test_guided_matching_takes_the_matchers_ratio_test_in_the_photo():
     for ratio, expected in ((0.9, [[142.0, 50.0]]), (None, [[42.0, 50.0], [142.0, 50.0]])):
         points2D, _, _ = guided_correspondences(Photos(), query, [None], np.eye(4), cam, 6.0, conf, ratio)
         np.testing.assert_allclose(sorted(points2D.tolist()), expected)
-    # the test itself: pair (query keypoint, photo keypoint with a 3D point, photo after photo)
-    np.testing.assert_array_equal(photo_ratio_test(query, [ref, ref], np.array([0, 1, 1, 0]), np.array([0, 1, 3, 2]),
-                                                   0.9), [False, True, True, False])
+    # the test itself: pairs of (query keypoint, photo, keypoint in that photo)
+    np.testing.assert_array_equal(photo_ratio_test(query, [ref, ref], np.array([0, 1, 1, 0]), np.array([0, 0, 1, 1]),
+                                                   np.array([0, 2, 2, 1]), 0.9), [False, True, True, False])
     assert conf.finish.guided_photo_ratio == 0.9 and make_conf("pnp+photos-disk").finish.guided_photo_ratio is None
     with pytest.raises(InputError, match="finish.guided_photo_ratio"):
         make_conf({"finish": {"guided_photo_ratio": 1.5}})

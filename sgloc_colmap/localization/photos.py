@@ -370,6 +370,9 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     refs = [ref.with_points() for ref in full]
     descriptors = np.concatenate([ref.features.descriptors for ref in refs])
     xyz = np.concatenate([ref.points3D for ref in refs])
+    # each row's photo and its keypoint there, for the ratio test in the photo
+    photo = np.concatenate([np.full(len(ref.point3D_ids), i) for i, ref in enumerate(refs)]).astype(np.int64)
+    in_photo = np.concatenate([np.flatnonzero(ref.point3D_ids >= 0) for ref in full]).astype(np.int64)
     if not len(xyz) or not len(query_features):
         return np.zeros((0, 2)), np.zeros((0, 3)), 0
     cam = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
@@ -400,31 +403,28 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     _, first = np.unique(keypoint[row], return_index=True)
     row = row[first]
     if photo_ratio is not None:
-        row = row[photo_ratio_test(query_features, full, keypoint[row], row, photo_ratio)]
+        row = row[photo_ratio_test(query_features, full, keypoint[row], photo[row], in_photo[row], photo_ratio)]
     return query_features.keypoints[keypoint[row]].astype(np.float64), xyz[row], int(within.sum())
 
 
 def photo_ratio_test(query_features: Features, photos: Sequence[PhotoFeatures], keypoint: np.ndarray,
-                     row: np.ndarray, ratio: float) -> np.ndarray:
-    """Whether each pair of a query keypoint (``keypoint`` [M]) and a photo keypoint with a 3D point (``row`` [M]:
-    an index into the ``photos``' keypoints with a 3D point, photo after photo) passes the nearest-neighbour
-    matcher's ratio test in that photo: the photo keypoint is the query keypoint's nearest among all the photo's
-    keypoints, at most ``ratio`` times as far as the second nearest (unit descriptors: distances from cosine
-    similarities). Returns [M] bool."""
+                     photo: np.ndarray, index: np.ndarray, ratio: float) -> np.ndarray:
+    """Whether each pair of a query keypoint (``keypoint`` [M]) and the keypoint ``index`` [M] of photo ``photo``
+    [M] (indices into ``photos``) passes the nearest-neighbour matcher's ratio test in that photo: the photo's
+    keypoint is the query keypoint's nearest among all the photo's keypoints, at most ``ratio`` times as far as the
+    second nearest (unit descriptors: distances from cosine similarities). Returns [M] bool."""
     keep = np.zeros(len(keypoint), bool)
-    starts = np.cumsum([0] + [int((ref.point3D_ids >= 0).sum()) for ref in photos])
     for i, ref in enumerate(photos):
-        pairs = np.flatnonzero((row >= starts[i]) & (row < starts[i + 1]))
+        pairs = np.flatnonzero(photo == i)
         descriptors = ref.features.descriptors
-        if not len(pairs) or len(descriptors) < 2:
-            keep[pairs] = len(descriptors) == 1
+        if len(descriptors) < 2:  # no second keypoint: the matcher's ratio is 0
+            keep[pairs] = True
             continue
-        own = np.flatnonzero(ref.point3D_ids >= 0)[row[pairs] - starts[i]]  # the pairs' keypoints in the photo
         # torch's product: numpy's BLAS starts a second thread pool, whose spinning threads slow torch's after it
         similarity = torch.from_numpy(query_features.descriptors[keypoint[pairs]]) @ torch.from_numpy(descriptors).T
         best = similarity.topk(2, dim=1)
         distance = torch.sqrt(torch.clamp(2 - 2 * best.values, min=0)).numpy()
-        keep[pairs] = (best.indices[:, 0].numpy() == own) & (distance[:, 0] <= ratio * distance[:, 1])
+        keep[pairs] = (best.indices[:, 0].numpy() == index[pairs]) & (distance[:, 0] <= ratio * distance[:, 1])
     return keep
 
 
