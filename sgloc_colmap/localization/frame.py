@@ -48,8 +48,9 @@ class Frame:
         full: the query at its own (undistorted) resolution, itself unless made smaller by :meth:`from_query`;
         raw: the query as given, with its own camera model (distorted pixels where it has distortion), for matching
             real photos, which are not resampled either; ``full`` for a pinhole query.
-        photo_matches: the photo finish's matches [M, 2] of these features with mapping photos, by feature conf
-            digest and photo name (a query's fallback finishes choose mostly the same photos: each pair once).
+        photo_matches: the photo finish's matches [M, 2] of these features with mapping photos (to the photo
+            keypoints with a 3D point), by feature conf digest and photo name (a query's fallback finishes choose
+            mostly the same photos: each pair once).
         feature_sources: the frame and conf whose SIFT stands for this frame's features of a conf, by conf
             (:meth:`take_features`).
     """

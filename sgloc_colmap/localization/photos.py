@@ -370,9 +370,6 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     refs = [ref.with_points() for ref in full]
     descriptors = np.concatenate([ref.features.descriptors for ref in refs])
     xyz = np.concatenate([ref.points3D for ref in refs])
-    # each row's photo and its keypoint there, for the ratio test in the photo
-    photo = np.concatenate([np.full(len(ref.point3D_ids), i) for i, ref in enumerate(refs)]).astype(np.int64)
-    in_photo = np.concatenate([np.flatnonzero(ref.point3D_ids >= 0) for ref in full]).astype(np.int64)
     if not len(xyz) or not len(query_features):
         return np.zeros((0, 2)), np.zeros((0, 3)), 0
     cam = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
@@ -402,7 +399,9 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     row = np.flatnonzero(ok)[order]
     _, first = np.unique(keypoint[row], return_index=True)
     row = row[first]
-    if photo_ratio is not None:
+    if photo_ratio is not None:  # each row's photo and its keypoint there
+        photo = np.concatenate([np.full(len(ref.point3D_ids), i) for i, ref in enumerate(refs)]).astype(np.int64)
+        in_photo = np.concatenate([np.flatnonzero(ref.point3D_ids >= 0) for ref in full]).astype(np.int64)
         row = row[photo_ratio_test(query_features, full, keypoint[row], photo[row], in_photo[row], photo_ratio)]
     return query_features.keypoints[keypoint[row]].astype(np.float64), xyz[row], int(within.sum())
 
