@@ -74,8 +74,8 @@ def query_matches(prepared: localize.Prepared, work: Path, queries: Path) -> dic
         features = Frame(image, camera).features(conf.features)
         out[name] = {"camera": camera, "baseline": (base["points2D"], base["points3D"])}
         for key, names in (("finish", finish["photos"]), ("finish_on_baseline", db)):
-            points2D, points3D, _ = photo_correspondences(photos, features, [by_name[n] for n in names], conf)
-            out[name][key] = (points2D, points3D)
+            matches = photo_correspondences(photos, features, [by_name[n] for n in names], conf)
+            out[name][key] = (matches.points2D, matches.points3D)
     atomic_write(cache, pickle.dumps(out))
     return out
 

@@ -81,7 +81,8 @@ FLAT_PRESETS = {
 
 # Fields added to the sections since, which have no flat name: their default, and the presets that set them.
 SECTION_FIELDS = {"finish.from_matcher_round": (False, {"pnp+photos": True}), "finish.fallback_max_error": (0.012, {}),
-                  "finish.shared_sift": (True, {}), "finish.guided_photo_ratio": (0.9, {"pnp+photos-disk": None})}
+                  "finish.shared_sift": (True, {}), "finish.guided_photo_ratio": (0.9, {"pnp+photos-disk": None}),
+                  "finish.noise_bins": (4, {})}
 
 
 def leaf_paths(conf, prefix: str = ""):

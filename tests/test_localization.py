@@ -578,8 +578,9 @@ def test_guided_matching_skips_look_alikes_within_the_window():
 
     for ratio, expected in ((0.9, [[140.0, 50.0]]), (1.0, [[40.0, 50.0], [140.0, 50.0]])):
         conf = make_conf({"finish": {"guided_ratio": ratio}})
-        points2D, matched, _ = guided_correspondences(Photos(), query, [None], np.eye(4), cam, 6.0, conf)
-        np.testing.assert_allclose(sorted(points2D.tolist()), expected)
+        matches = guided_correspondences(Photos(), query, [None], np.eye(4), cam, 6.0, conf)
+        np.testing.assert_allclose(sorted(matches.points2D.tolist()), expected)
+        np.testing.assert_array_equal(query.keypoints[matches.keypoints], matches.points2D)
     with pytest.raises(InputError, match="finish.guided_ratio"):
         make_conf({"finish": {"guided_ratio": 0.0}})
 
@@ -609,14 +610,85 @@ def test_guided_matching_takes_the_matchers_ratio_test_in_the_photo():
 
     conf = make_conf()
     for ratio, expected in ((0.9, [[142.0, 50.0]]), (None, [[42.0, 50.0], [142.0, 50.0]])):
-        points2D, _, _ = guided_correspondences(Photos(), query, [None], np.eye(4), cam, 6.0, conf, ratio)
-        np.testing.assert_allclose(sorted(points2D.tolist()), expected)
+        matches = guided_correspondences(Photos(), query, [None], np.eye(4), cam, 6.0, conf, ratio)
+        np.testing.assert_allclose(sorted(matches.points2D.tolist()), expected)
     # the test itself: pairs of (query keypoint, photo, keypoint in that photo)
     np.testing.assert_array_equal(photo_ratio_test(query, [ref, ref], np.array([0, 1, 1, 0]), np.array([0, 0, 1, 1]),
                                                    np.array([0, 2, 2, 1]), 0.9), [False, True, True, False])
     assert conf.finish.guided_photo_ratio == 0.9 and make_conf("pnp+photos-disk").finish.guided_photo_ratio is None
     with pytest.raises(InputError, match="finish.guided_photo_ratio"):
         make_conf({"finish": {"guided_photo_ratio": 1.5}})
+
+
+def synthetic_matches(camera: pycolmap.Camera, sigma: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points in front of an identity camera and their pixels with Gaussian noise of ``sigma`` [M] px."""
+    rng = np.random.default_rng(seed)
+    points3D = rng.uniform([-2.0, -1.5, 3.0], [2.0, 1.5, 8.0], (len(sigma), 3))
+    return camera.img_from_cam(points3D) + rng.normal(size=(len(sigma), 2)) * sigma[:, None], points3D
+
+
+@pytest.mark.parametrize("model, params", [("PINHOLE", [500.0, 510.0, 320.0, 240.0]),
+                                           ("SIMPLE_RADIAL", [527.0, 320.0, 240.0, -0.05])])
+def test_weighted_pose_refinement_is_pycolmaps_with_equal_noise_and_weighs_by_it(model, params):
+    """All noise 1: pycolmap's refinement (Cauchy at 1 px) to a small fraction of the pose's own error, also through
+    a distortion; matches of known unequal noise (0.1 and 1.5 px) weighed by it: nearer the true pose than
+    pycolmap's over trials."""
+    from sgloc_colmap.localization.pnp import refine_pose_weighted
+
+    camera_ = pycolmap.Camera(model=model, width=640, height=480, params=params)
+    centre = lambda pose: -pose[:3, :3].T @ pose[:3, 3]  # noqa: E731 (the true pose is the identity)
+    plain, weighted = [], []
+    for seed in range(12):
+        sigma = np.where(np.arange(400) % 2 == 0, 0.1, 1.5)
+        points2D, points3D = synthetic_matches(camera_, sigma, seed)
+        pose = matrix_from_rigid(estimate_pose(points2D, points3D, camera_, 12.0)["cam_from_world"])
+        same = refine_pose_weighted(pose, points2D, points3D, np.ones(len(sigma)), camera_)
+        assert np.abs(same - pose).max() < 0.1 * np.linalg.norm(centre(pose))
+        plain.append(np.linalg.norm(centre(pose)))
+        weighted.append(np.linalg.norm(centre(refine_pose_weighted(pose, points2D, points3D, sigma, camera_))))
+    assert np.median(weighted) < 0.8 * np.median(plain)
+    # a point behind the camera counts for nothing
+    behind = np.concatenate([points3D, [[0.0, 0.0, -5.0]]]), np.concatenate([points2D, [[320.0, 240.0]]])
+    moved = refine_pose_weighted(pose, behind[1], behind[0], np.ones(len(behind[0])), camera_)
+    np.testing.assert_allclose(moved, refine_pose_weighted(pose, points2D, points3D, np.ones(len(points2D)), camera_),
+                               atol=1e-9)
+
+
+def test_match_noise_is_each_groups_spread_over_all_inliers():
+    """Each group's root median squared error; that of all the inliers for a group of too few, 1 for a set of exact
+    matches; the finish's refinement with the coarse keypoints' noise 15x the fine ones' comes nearer the true pose
+    than pycolmap's, and a query whose errors do not grow with scale stays near pycolmap's pose."""
+    from sgloc_colmap.localization.photos import match_noise, refine_by_noise
+
+    errors = np.concatenate([np.full(50, 0.5), np.full(50, 2.0), np.full(5, 8.0), np.full(20, 40.0)])
+    groups = np.repeat([0, 1, 2, 3], [50, 50, 5, 20])
+    inliers = errors < 10  # group 3: outliers only
+    overall = np.sqrt(np.median(errors[inliers] ** 2))
+    np.testing.assert_allclose(match_noise(errors, inliers, groups),
+                               np.concatenate([np.full(50, 0.5), np.full(50, 2.0), np.full(25, overall)]))
+    np.testing.assert_array_equal(match_noise(np.zeros(20), np.ones(20, bool), np.zeros(20, int)), np.ones(20))
+
+    camera_ = pycolmap.Camera(model="SIMPLE_RADIAL", width=640, height=480, params=[527.0, 320.0, 240.0, -0.05])
+    centre = lambda pose: -pose[:3, :3].T @ pose[:3, 3]  # noqa: E731
+    plain, weighted = [], []
+    for seed in range(12):
+        scales = np.where(np.arange(600) % 2 == 0, 2.0, 16.0)
+        points2D, points3D = synthetic_matches(camera_, np.where(scales < 5, 0.1, 1.5), seed)
+        ret = estimate_pose(points2D, points3D, camera_, 12.0)
+        pose, inliers = matrix_from_rigid(ret["cam_from_world"]), np.asarray(ret["inlier_mask"], bool)
+        plain.append(np.linalg.norm(centre(pose)))
+        weighted.append(np.linalg.norm(centre(refine_by_noise(pose, points2D, points3D, inliers, scales, 4,
+                                                              camera_))))
+    assert np.median(weighted) < 0.8 * np.median(plain)
+    # the same noise at every scale: the weights stay near 1, the pose near pycolmap's
+    points2D, points3D = synthetic_matches(camera_, np.ones(600), 0)
+    ret = estimate_pose(points2D, points3D, camera_, 12.0)
+    pose, inliers = matrix_from_rigid(ret["cam_from_world"]), np.asarray(ret["inlier_mask"], bool)
+    again = refine_by_noise(pose, points2D, points3D, inliers, scales, 4, camera_)
+    assert np.linalg.norm(centre(again) - centre(pose)) < 0.3 * np.linalg.norm(centre(pose))
+    assert make_conf().finish.noise_bins == 4 and make_conf({"finish": {"noise_bins": None}}).finish.noise_bins is None
+    with pytest.raises(InputError, match="finish.noise_bins"):
+        make_conf({"finish": {"noise_bins": 0}})
 
 
 def test_photo_finish_model_is_triangulated_once_per_source_model(tmp_path, monkeypatch):
@@ -731,7 +803,7 @@ def test_the_photo_finish_pools_the_last_render_rounds_inliers(room_map, splat_m
     from_photos = []
     real = photos_module.guided_correspondences
     monkeypatch.setattr(photos_module, "guided_correspondences",
-                        lambda *args: (lambda out: from_photos.append(len(out[0])) or out)(real(*args)))
+                        lambda *args: (lambda out: from_photos.append(len(out.points2D)) or out)(real(*args)))
     pooled = Localizer(room_map, conf, source_model=model_dir, source_images=images).localize(
         image, camera(), coarse=coarse)
     finish = pooled.best.photos
@@ -749,7 +821,7 @@ def test_the_finish_from_the_matcher_round_tracks_only_where_it_is_rejected(room
     from_photos = []
     real = photos_module.guided_correspondences
     monkeypatch.setattr(photos_module, "guided_correspondences",
-                        lambda *args: (lambda out: from_photos.append(len(out[0])) or out)(real(*args)))
+                        lambda *args: (lambda out: from_photos.append(len(out.points2D)) or out)(real(*args)))
     model_dir, images = photo_model(splat_map, tmp_path)
     image, gt = query(splat_map, 2.5)
     coarse = [rigid_from_matrix(perturb(gt, 0.05, 2.0, seed=9))]

@@ -155,6 +155,12 @@ class FinishConf:
                                                  "nearest (the matcher's ratio test, which the window alone does "
                                                  "not make: it drops points whose look-alikes repeat in the photo; "
                                                  "None: off).")
+    noise_bins: int | None = doc_field(4, "the final pose refined again with each inlier's error in units of its "
+                                       "group's spread among the query's inliers (Cauchy at 1): the photos' matches "
+                                       "in this many quantiles of their query keypoint's scale (coarser SIFT "
+                                       "keypoints are located less precisely), the pooled matches (render round, "
+                                       "hloc's) one group. Needs keypoint scales (SIFT); None: pycolmap's refinement "
+                                       "alone.")
     from_matcher_round: bool = doc_field(False, "finish from the pnp matcher round's pose, before any tracking "
                                          "round (the pnp rounds rendering nothing at query time); where that finish "
                                          "is rejected, the chosen candidate's tracking rounds run and it finishes "
@@ -293,6 +299,8 @@ class LocalizerConf(RenamedFields):
             raise InputError(f"finish.guided_ratio must be in (0, 1], got {finish.guided_ratio}")
         if finish.guided_photo_ratio is not None and not 0.0 < finish.guided_photo_ratio <= 1.0:
             raise InputError(f"finish.guided_photo_ratio must be in (0, 1] or None, got {finish.guided_photo_ratio}")
+        if finish.noise_bins is not None and not (isinstance(finish.noise_bins, int) and finish.noise_bins >= 1):
+            raise InputError(f"finish.noise_bins must be an integer >= 1 or None, got {finish.noise_bins!r}")
         if not finish.guided_px or min(finish.guided_px) <= 0:
             raise InputError(f"finish.guided_px must be one or more windows > 0 px, got {finish.guided_px}")
         if finish.matching not in PHOTO_MATCHING:

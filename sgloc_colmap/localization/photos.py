@@ -18,7 +18,8 @@ pixels as given (distorted pixels are not resampled, as the photos' are not, and
 matches either guided by the refined pose (:func:`guided_correspondences`: each photo's 3D points projected into
 the query take the most similar query keypoint within a window, no network) or by the feature matcher with each
 photo (:func:`photo_correspondences`, also where no refined pose guides: the fallback below); PnP + LO-RANSAC over
-the unique (query keypoint, 3D point) pairs. The query keypoints are used as detected: the photos are seen from
+the unique (query keypoint, 3D point) pairs, the pose then refined with each match weighed by its group's noise
+(:func:`refine_by_noise`, ``conf.finish.noise_bins``). The query keypoints are used as detected: the photos are seen from
 other viewpoints, and a translation-only tracker (the render rounds' sub-pixel step) is biased by the perspective
 change between them. The new pose replaces the render-based one when it has ``conf.min_inliers`` inliers and lies
 within ``conf.finish.max_change`` of it (radians + translation relative to the scene depth), so a wrong
@@ -72,7 +73,7 @@ from ..io import (
 from .config import LocalizerConf
 from .frame import Frame
 from .geometry import pose_change
-from .pnp import estimate_pose, tick
+from .pnp import estimate_pose, refine_pose_weighted, tick
 
 
 class ObservedPoints:
@@ -327,15 +328,32 @@ class PhotoResult:
                 "timings": dict(self.timings)}
 
 
+@dataclass
+class PhotoMatches:
+    """The query's 2D-3D matches through photos: its keypoints ``points2D`` [M, 2] (full-resolution pixels), their
+    index among the query's keypoints ``keypoints`` [M], the 3D points ``points3D`` [M, 3]; ``num_matches``: the
+    matcher's matches to keypoints with a 3D point, or the guided candidate pairs within the windows."""
+
+    points2D: np.ndarray
+    keypoints: np.ndarray
+    points3D: np.ndarray
+    num_matches: int
+
+    @classmethod
+    def of(cls, query_features: Features, keypoints: np.ndarray, points3D: np.ndarray,
+           num_matches: int) -> PhotoMatches:
+        keypoints = np.asarray(keypoints, np.int64).reshape(-1)
+        return cls(query_features.keypoints[keypoints].astype(np.float64).reshape(-1, 2), keypoints,
+                   np.asarray(points3D, np.float64).reshape(-1, 3), num_matches)
+
+
 def photo_correspondences(photos: ReferencePhotos, query_features: Features, chosen: Sequence[pycolmap.Image],
-                          conf: LocalizerConf, matched: dict[str, np.ndarray] | None = None
-                          ) -> tuple[np.ndarray, np.ndarray, int]:
+                          conf: LocalizerConf, matched: dict[str, np.ndarray] | None = None) -> PhotoMatches:
     """The query's 2D-3D matches through the ``chosen`` photos: the query (``query_features``, full-resolution
     pixels) matched with each photo, only its matches to photo keypoints with a 3D point (``match_features``'s
     ``wanted1``: those of the whole matching, at a fraction of its cost), each kept once per (query keypoint, 3D
     point) in the order found; ``matched``: each photo's matches [M, 2] by name, read where present and filled
-    where not (the same query's earlier calls). Returns (points2D [M, 2], points3D [M, 3], matches with a 3D point
-    over the photos)."""
+    where not (the same query's earlier calls)."""
     pairs: dict[tuple[int, int], np.ndarray] = {}
     num_matches = 0
     matched = {} if matched is None else matched
@@ -348,14 +366,12 @@ def photo_correspondences(photos: ReferencePhotos, query_features: Features, cho
         num_matches += len(matches)
         for q, r in matches.tolist():
             pairs.setdefault((q, int(ref.point3D_ids[r])), ref.points3D[r])
-    points2D = query_features.keypoints[[q for q, _ in pairs]].astype(np.float64).reshape(-1, 2)
-    return points2D, np.array(list(pairs.values())).reshape(-1, 3), num_matches
+    return PhotoMatches.of(query_features, [q for q, _ in pairs], np.array(list(pairs.values())), num_matches)
 
 
 def guided_correspondences(photos: ReferencePhotos, query_features: Features, chosen: Sequence[pycolmap.Image],
                            cam_from_world: np.ndarray, camera: pycolmap.Camera, window_px: float,
-                           conf: LocalizerConf, photo_ratio: float | None = None
-                           ) -> tuple[np.ndarray, np.ndarray, int]:
+                           conf: LocalizerConf, photo_ratio: float | None = None) -> PhotoMatches:
     """The query's 2D-3D matches through the ``chosen`` photos, guided by a pose: each 3D point that a photo
     keypoint observes is projected into the query with ``cam_from_world`` [4, 4] and ``camera`` (the query's, any
     model) and takes, among the query keypoints within ``window_px`` of it, the one whose descriptor is most
@@ -364,14 +380,14 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     distance ratio ``conf.finish.guided_ratio``); each query keypoint keeps its most similar point. A pose from the
     render rounds is right to a few pixels, so a small window replaces the matcher's attention over every keypoint
     pair (milliseconds instead of a network pass per photo). With ``photo_ratio``, each pair must also pass the
-    matcher's ratio test in the point's photo (:func:`photo_ratio_test`).
-    Returns (points2D [M, 2], points3D [M, 3], candidate pairs within the window)."""
+    matcher's ratio test in the point's photo (:func:`photo_ratio_test`); ``num_matches``: the candidate pairs
+    within the window."""
     full = [photos.features(image, conf.finish_features, conf.finish.association_px) for image in chosen]
     refs = [ref.with_points() for ref in full]
     descriptors = np.concatenate([ref.features.descriptors for ref in refs])
     xyz = np.concatenate([ref.points3D for ref in refs])
     if not len(xyz) or not len(query_features):
-        return np.zeros((0, 2)), np.zeros((0, 3)), 0
+        return PhotoMatches.of(query_features, [], [], 0)
     cam = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     uv = np.full((len(cam), 2), 1e9)  # far from every keypoint: no match
     front = cam[:, 2] > 1e-6
@@ -403,7 +419,7 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
         photo = np.concatenate([np.full(len(ref.point3D_ids), i) for i, ref in enumerate(refs)]).astype(np.int64)
         in_photo = np.concatenate([np.flatnonzero(ref.point3D_ids >= 0) for ref in full]).astype(np.int64)
         row = row[photo_ratio_test(query_features, full, keypoint[row], photo[row], in_photo[row], photo_ratio)]
-    return query_features.keypoints[keypoint[row]].astype(np.float64), xyz[row], int(within.sum())
+    return PhotoMatches.of(query_features, keypoint[row], xyz[row], int(within.sum()))
 
 
 def photo_ratio_test(query_features: Features, photos: Sequence[PhotoFeatures], keypoint: np.ndarray,
@@ -425,6 +441,48 @@ def photo_ratio_test(query_features: Features, photos: Sequence[PhotoFeatures], 
         distance = torch.sqrt(torch.clamp(2 - 2 * best.values, min=0)).numpy()
         keep[pairs] = (best.indices[:, 0].numpy() == index[pairs]) & (distance[:, 0] <= ratio * distance[:, 1])
     return keep
+
+
+def match_noise(errors: np.ndarray, inliers: np.ndarray, groups: np.ndarray, min_inliers: int = 10) -> np.ndarray:
+    """Each 2D-3D match's noise [M] (pixels): the root median squared reprojection error (``errors`` [M], pixels)
+    of the inliers (``inliers`` [M] bool) of its group (``groups`` [M]); that of all the inliers where its group has
+    fewer than ``min_inliers``; 1 everywhere where the inliers' errors are all 0."""
+    overall = float(np.sqrt(np.median(errors[inliers] ** 2))) if inliers.any() else 0.0
+    if overall <= 0:
+        return np.ones(len(errors))
+    sigma = np.full(len(errors), overall)
+    for group in np.unique(groups):
+        member = groups == group
+        if (inliers & member).sum() >= min_inliers:
+            sigma[member] = max(float(np.sqrt(np.median(errors[inliers & member] ** 2))), 1e-3 * overall)
+    return sigma
+
+
+def refine_by_noise(cam_from_world: np.ndarray, points2D: np.ndarray, points3D: np.ndarray, inliers: np.ndarray,
+                    scales: np.ndarray, bins: int, camera: pycolmap.Camera) -> np.ndarray:
+    """The finish's pose ``cam_from_world`` [4, 4] refined again on its ``inliers`` [M] among ``points2D`` [M, 2] /
+    ``points3D`` [M, 3], each match's error in units of its group's noise (:func:`match_noise`, from the errors at
+    that pose), Cauchy at 1: the first ``len(scales)`` matches (the photos', ``scales`` [P]: their query keypoint's
+    size) in ``bins`` quantiles of the inliers' sizes, the others (pooled from elsewhere) one group.
+
+    Why: a keypoint detected at a coarser scale is located less precisely (ORB-SLAM weighs each match by its
+    octave), and the pooled render-round matches err more than the photos'; pycolmap's refinement counts every
+    inlier alike, with its robust loss at a fixed pixel scale. The noise is measured on the query's own inliers:
+    a blurred image, whose finest keypoints are no more precise than its coarser ones, gets equal weights, and the
+    loss follows the query's own noise level rather than a pixel constant."""
+    if inliers.sum() < 6:
+        return cam_from_world
+    cam = points3D @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    errors = np.full(len(cam), np.inf)
+    front = cam[:, 2] > 1e-9
+    errors[front] = np.linalg.norm(camera.img_from_cam(cam[front], check_cheirality=False) - points2D[front], axis=1)
+    photo = np.arange(len(points2D)) < len(scales)
+    groups = np.full(len(points2D), bins)
+    sized = scales[inliers[photo]]
+    if len(sized):
+        groups[photo] = np.searchsorted(np.quantile(sized, np.linspace(0, 1, bins + 1)[1:-1]), scales)
+    sigma = match_noise(errors, inliers & np.isfinite(errors), groups)
+    return refine_pose_weighted(cam_from_world, points2D[inliers], points3D[inliers], sigma[inliers], camera)
 
 
 def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
@@ -453,14 +511,14 @@ def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np
     # the matcher: one pass; guided: one pass per window, each around the pose of the one before
     windows = finish.guided_px if guided else (None,)
     for pass_index, window in enumerate(windows):
+        last = pass_index == len(windows) - 1
         if guided:  # the matcher's ratio test in the last pass, on the pairs its window leaves
-            photo_ratio = finish.guided_photo_ratio if pass_index == len(windows) - 1 else None
-            points2D, points3D, result.num_matches = guided_correspondences(
-                photos, query_features, chosen, pose, query.camera, window, conf, photo_ratio)
+            matches = guided_correspondences(photos, query_features, chosen, pose, query.camera, window, conf,
+                                             finish.guided_photo_ratio if last else None)
         else:
             matched = query.photo_matches.setdefault(conf_digest(conf.finish_features), {})
-            points2D, points3D, result.num_matches = photo_correspondences(photos, query_features, chosen, conf,
-                                                                           matched)
+            matches = photo_correspondences(photos, query_features, chosen, conf, matched)
+        points2D, points3D, result.num_matches = matches.points2D, matches.points3D, matches.num_matches
         if extra is not None:
             points2D, points3D = np.concatenate([points2D, extra[0]]), np.concatenate([points3D, extra[1]])
         start = tick(result.timings, "match", start)  # with each photo's extraction on its first use
@@ -475,6 +533,10 @@ def finish_with_photos(photos: ReferencePhotos, frame: Frame, cam_from_world: np
             result.reason = f"no PnP pose from {len(points2D)} 2D-3D matches"
             return result
         pose = matrix_from_rigid(ret["cam_from_world"])
+        if last and finish.noise_bins and query_features.scales is not None:
+            pose = refine_by_noise(pose, points2D, points3D, np.asarray(ret["inlier_mask"], dtype=bool),
+                                   query_features.scales[matches.keypoints], finish.noise_bins, query.camera)
+            start = tick(result.timings, "pnp", start)
     result.cam_from_world = pose
     result.num_inliers, result.inlier_mask = int(ret["num_inliers"]), np.asarray(ret["inlier_mask"], dtype=bool)
     depth = points3D @ cam_from_world[:3, :3].T[:, 2] + cam_from_world[2, 3]

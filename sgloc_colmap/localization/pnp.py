@@ -197,6 +197,44 @@ def estimate_pose(points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.C
     return pycolmap.estimate_and_refine_absolute_pose(points2D, points3D, camera, options, refinement)
 
 
+def refine_pose_weighted(cam_from_world: np.ndarray, points2D: np.ndarray, points3D: np.ndarray,
+                         sigma: np.ndarray, camera: pycolmap.Camera, loss_scale: float = 1.0,
+                         max_iterations: int = 50) -> np.ndarray:
+    """``cam_from_world`` [4, 4] refined on 2D-3D matches (``points2D`` [M, 2] in pixels of ``camera``, any model;
+    ``points3D`` [M, 3]) whose reprojection errors count divided by ``sigma`` [M] (each match's noise, pixels; all
+    1: pycolmap's refinement of :func:`estimate_pose`, to its tolerance). Gauss-Newton on COLMAP's loss, Cauchy at
+    ``loss_scale`` (in units of the divided errors), iteratively reweighted; the errors are measured in the camera's
+    normalised plane times its mean focal length (its distortion undone once, at the keypoints), the pose moved by
+    increments in its camera frame. Returns the refined [4, 4]."""
+    rays = camera.cam_from_img(np.asarray(points2D, np.float64).reshape(-1, 2))
+    scale = camera.mean_focal_length() / np.asarray(sigma, np.float64)
+    rot, t = cam_from_world[:3, :3].copy(), cam_from_world[:3, 3].copy()
+    for _ in range(max_iterations):
+        cam = points3D @ rot.T + t
+        front = cam[:, 2] > 1e-9  # a point behind the camera counts for nothing
+        inverse_z = np.where(front, 1.0 / np.where(front, cam[:, 2], 1.0), 0.0)
+        x, y = cam[:, 0] * inverse_z, cam[:, 1] * inverse_z
+        error_x, error_y = (x - rays[:, 0]) * scale, (y - rays[:, 1]) * scale
+        weight = front / (1.0 + (error_x ** 2 + error_y ** 2) / loss_scale ** 2)
+        # d(x, y) / d(w, v) for cam -> exp(w) cam + v
+        jacobian_x = np.stack([-x * y, 1 + x * x, -y, inverse_z, 0 * x, -x * inverse_z], axis=1) * scale[:, None]
+        jacobian_y = np.stack([-1 - y * y, x * y, x, 0 * x, inverse_z, -y * inverse_z], axis=1) * scale[:, None]
+        hessian = (jacobian_x * weight[:, None]).T @ jacobian_x + (jacobian_y * weight[:, None]).T @ jacobian_y
+        gradient = jacobian_x.T @ (weight * error_x) + jacobian_y.T @ (weight * error_y)
+        try:
+            step = -np.linalg.solve(hessian, gradient)
+        except np.linalg.LinAlgError:
+            break
+        turn = cv2.Rodrigues(step[:3])[0]
+        rot, t = turn @ rot, turn @ t + step[3:]
+        # converged: under a nanoradian and a billionth of the points' depth
+        if max(np.abs(step[:3]).max(), np.abs(step[3:]).max() / max(float(np.median(cam[front, 2])), 1e-12)) < 1e-9:
+            break
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rot, t
+    return out
+
+
 def refine_pnp(splat_map: SplatMap, frame: Frame, cam_from_world: np.ndarray, conf: LocalizerConf,
                views: ViewCache | None = None) -> PnPResult:
     """Up to ``conf.pnp.iterations`` render -> match (or track) -> PnP rounds from ``cam_from_world`` [4, 4]
