@@ -19,8 +19,8 @@ matches either guided by the refined pose (:func:`guided_correspondences`: each 
 the query take the most similar query keypoint within a window, no network) or by the feature matcher with each
 photo (:func:`photo_correspondences`, also where no refined pose guides: the fallback below); PnP + LO-RANSAC over
 the unique (query keypoint, 3D point) pairs, the pose then refined with each match weighed by its group's noise
-(:func:`refine_by_noise`, ``conf.finish.noise_bins``). The query keypoints are used as detected: the photos are seen from
-other viewpoints, and a translation-only tracker (the render rounds' sub-pixel step) is biased by the perspective
+(:func:`refine_by_noise`, ``conf.finish.noise_bins``). The query keypoints are used as detected: the photos are seen
+from other viewpoints, and a translation-only tracker (the render rounds' sub-pixel step) is biased by the perspective
 change between them. The new pose replaces the render-based one when it has ``conf.min_inliers`` inliers and lies
 within ``conf.finish.max_change`` of it (radians + translation relative to the scene depth), so a wrong
 association cannot move a right pose far.
