@@ -632,7 +632,7 @@ def synthetic_matches(camera: pycolmap.Camera, sigma: np.ndarray, seed: int) -> 
 def test_weighted_pose_refinement_is_pycolmaps_with_equal_noise_and_weighs_by_it(model, params):
     """All noise 1: pycolmap's refinement (Cauchy at 1 px) to a small fraction of the pose's own error, also through
     a distortion; matches of known unequal noise (0.1 and 1.5 px) weighed by it: nearer the true pose than
-    pycolmap's over trials."""
+    pycolmap's over trials; points behind the camera count for nothing."""
     from sgloc_colmap.localization.pnp import refine_pose_weighted
 
     camera_ = pycolmap.Camera(model=model, width=640, height=480, params=params)
@@ -652,6 +652,9 @@ def test_weighted_pose_refinement_is_pycolmaps_with_equal_noise_and_weighs_by_it
     moved = refine_pose_weighted(pose, behind[1], behind[0], np.ones(len(behind[0])), camera_)
     np.testing.assert_allclose(moved, refine_pose_weighted(pose, points2D, points3D, np.ones(len(points2D)), camera_),
                                atol=1e-9)
+    # every point behind it: nothing fixes the pose, which is returned as given
+    np.testing.assert_array_equal(refine_pose_weighted(pose, points2D, -points3D, np.ones(len(points2D)), camera_),
+                                  pose)
 
 
 def test_match_noise_is_each_groups_spread_over_all_inliers():

@@ -223,7 +223,9 @@ def refine_pose_weighted(cam_from_world: np.ndarray, points2D: np.ndarray, point
         gradient = jacobian_x.T @ (weight * error_x) + jacobian_y.T @ (weight * error_y)
         try:
             step = -np.linalg.solve(hessian, gradient)
-        except np.linalg.LinAlgError:
+        except np.linalg.LinAlgError:  # too few points in front of the camera to fix the pose
+            break
+        if not np.isfinite(step).all():
             break
         turn = cv2.Rodrigues(step[:3])[0]
         rot, t = turn @ rot, turn @ t + step[3:]
