@@ -202,25 +202,34 @@ def refine_pose_weighted(cam_from_world: np.ndarray, points2D: np.ndarray, point
                          max_iterations: int = 50) -> np.ndarray:
     """``cam_from_world`` [4, 4] refined on 2D-3D matches (``points2D`` [M, 2] in pixels of ``camera``, any model;
     ``points3D`` [M, 3]) whose reprojection errors count divided by ``sigma`` [M] (each match's noise, pixels; all
-    1: pycolmap's refinement of :func:`estimate_pose`, to its tolerance). Gauss-Newton on COLMAP's loss, Cauchy at
-    ``loss_scale`` (in units of the divided errors), iteratively reweighted; the errors are measured in the camera's
-    normalised plane times its mean focal length (its distortion undone once, at the keypoints), the pose moved by
-    increments in its camera frame. Returns the refined [4, 4]."""
-    rays = camera.cam_from_img(np.asarray(points2D, np.float64).reshape(-1, 2))
-    scale = camera.mean_focal_length() / np.asarray(sigma, np.float64)
+    1: the cost of pycolmap's refinement in :func:`estimate_pose`, which ceres's default function tolerance stops
+    short of its minimum). Gauss-Newton on COLMAP's loss, Cauchy at ``loss_scale`` (in units of the divided errors),
+    iteratively reweighted, on the reprojection errors in pixels; the pose moves by increments in its camera frame,
+    and the camera model's own derivative (its distortion) is taken by finite differences in its normalised plane.
+    Returns the refined [4, 4]."""
+    points2D = np.asarray(points2D, np.float64).reshape(-1, 2)
+    inverse_sigma = 1.0 / np.asarray(sigma, np.float64)
     rot, t = cam_from_world[:3, :3].copy(), cam_from_world[:3, 3].copy()
+    delta = 1e-6  # of the normalised plane: about a thousandth of a pixel
     for _ in range(max_iterations):
         cam = points3D @ rot.T + t
         front = cam[:, 2] > 1e-9  # a point behind the camera counts for nothing
         inverse_z = np.where(front, 1.0 / np.where(front, cam[:, 2], 1.0), 0.0)
         x, y = cam[:, 0] * inverse_z, cam[:, 1] * inverse_z
-        error_x, error_y = (x - rays[:, 0]) * scale, (y - rays[:, 1]) * scale
-        weight = front / (1.0 + (error_x ** 2 + error_y ** 2) / loss_scale ** 2)
-        # d(x, y) / d(w, v) for cam -> exp(w) cam + v
-        jacobian_x = np.stack([-x * y, 1 + x * x, -y, inverse_z, 0 * x, -x * inverse_z], axis=1) * scale[:, None]
-        jacobian_y = np.stack([-1 - y * y, x * y, x, 0 * x, inverse_z, -y * inverse_z], axis=1) * scale[:, None]
-        hessian = (jacobian_x * weight[:, None]).T @ jacobian_x + (jacobian_y * weight[:, None]).T @ jacobian_y
-        gradient = jacobian_x.T @ (weight * error_x) + jacobian_y.T @ (weight * error_y)
+        plane = np.stack([x, y, np.ones_like(x)], axis=1)
+        pixels = camera.img_from_cam(plane)
+        d_x = (camera.img_from_cam(plane + [delta, 0, 0]) - pixels) / delta  # d(pixel) / dx [M, 2]
+        d_y = (camera.img_from_cam(plane + [0, delta, 0]) - pixels) / delta
+        error = (pixels - points2D) * inverse_sigma[:, None]
+        weight = front / (1.0 + (error ** 2).sum(axis=1) / loss_scale ** 2)
+        # d(x, y) / d(w, v) for cam -> exp(w) cam + v, then through the camera model to pixels
+        zero = np.zeros_like(x)
+        plane_x = np.stack([-x * y, 1 + x * x, -y, inverse_z, zero, -x * inverse_z], axis=1)
+        plane_y = np.stack([-1 - y * y, x * y, x, zero, inverse_z, -y * inverse_z], axis=1)
+        jacobian_u = (d_x[:, :1] * plane_x + d_y[:, :1] * plane_y) * inverse_sigma[:, None]
+        jacobian_v = (d_x[:, 1:] * plane_x + d_y[:, 1:] * plane_y) * inverse_sigma[:, None]
+        hessian = (jacobian_u * weight[:, None]).T @ jacobian_u + (jacobian_v * weight[:, None]).T @ jacobian_v
+        gradient = jacobian_u.T @ (weight * error[:, 0]) + jacobian_v.T @ (weight * error[:, 1])
         try:
             step = -np.linalg.solve(hessian, gradient)
         except np.linalg.LinAlgError:  # too few points in front of the camera to fix the pose
