@@ -171,6 +171,7 @@ def open_setup(reference_sfm: str | Path | pycolmap.Reconstruction | None, retri
         # fail now, not at every query, when the map has no submaps (or no usable retrieval model: a warning)
         if pairs is None and not localizer.takes_every_submap:
             localizer.retriever  # noqa: B018
+        localizer.warm_up()
     return Setup(localizer.map.reference if reference is None else reference, localizer, structure, pairs,
                  image_dir, ransac_thresh)
 

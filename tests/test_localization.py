@@ -6,6 +6,8 @@ import json
 import math
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -185,6 +187,38 @@ def test_localizer_chooses_the_right_candidate(room_map, splat_map):
     assert set(out.timings) >= {"retrieval", "filter", "refine", "total"}
     assert all(c.psnr is not None for c in out.candidates)
     assert out.candidates[2].source == "x"
+
+
+WARM_UP_SCRIPT = """
+import json
+import sys
+from sgloc_colmap.io import rigid_from_matrix
+from sgloc_colmap.localization import Localizer
+from sgloc_colmap.mapping import SplatMap
+from sgloc_colmap.render import backend_cpu
+from tests.scenes.room import camera, query
+
+kernels = [getattr(backend_cpu, name) for name in dir(backend_cpu) if hasattr(getattr(backend_cpu, name), "signatures")]
+localizer = Localizer(sys.argv[1])
+before = {k.__name__: len(k.signatures) for k in kernels}
+localizer.warm_up()
+warm = {k.__name__: len(k.signatures) for k in kernels}
+image, gt = query(SplatMap.load(sys.argv[1]), 3.5)
+localizer.localize(image, camera(), coarse=[rigid_from_matrix(gt)])
+print(json.dumps([before, warm, {k.__name__: len(k.signatures) for k in kernels}]))
+"""
+
+
+def test_warm_up_loads_every_kernel_a_query_renders_with(room_map):
+    """In a fresh process, warm_up loads the renderer's kernels (from numba's on-disk cache or by compiling them):
+    the query after it loads no other."""
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", WARM_UP_SCRIPT, str(room_map)], cwd=root, capture_output=True,
+                         text=True, check=True, env={**os.environ, "PYTHONPATH": str(root)})
+    before, warm, after = json.loads(out.stdout.strip().splitlines()[-1])
+    assert not any(before.values())  # nothing loaded by opening the map
+    assert warm["_project"] and warm["_forward_image"]
+    assert after == warm
 
 
 def test_localizer_undistorts_and_rescales_queries(room_map, splat_map):

@@ -360,6 +360,18 @@ class Localizer:
                               self.conf.render.near_fraction)
         return psnr(render["rgb"], small.image)
 
+    def warm_up(self) -> float:
+        """Render the map once, at a tiny size, at its first posed reference image: the renderer's compiled kernels
+        (numba's from its on-disk cache, or gsplat's) load here, once per process, where a batch or a sequence opens
+        its map, rather than inside its first query. Returns the seconds it took."""
+        start = time.perf_counter()
+        posed = [im for im in self.map.reference.images.values() if im.has_pose]
+        if posed:  # the kernels' types, not the image's size, decide what loads
+            camera = pycolmap.Camera(model="PINHOLE", width=8, height=6, params=[8.0, 8.0, 4.0, 3.0])
+            render_numpy(self.map, matrix_from_rigid(posed[0].cam_from_world()), camera,
+                         self.conf.execution.backend, self.conf.render.near_fraction)
+        return time.perf_counter() - start
+
     # --- the entry point --------------------------------------------------------------------------------------
     def localize(self, image: np.ndarray, camera: pycolmap.Camera, coarse: Sequence[Coarse] | None = None,
                  structure: StructurePose | None = None) -> Localization:

@@ -78,11 +78,11 @@ from .pnp import estimate_pose, refine_pose_weighted, tick
 
 class ObservedPoints:
     """The observations of 3D points in one model image, indexed for nearest-observation queries: reading them
-    from pycolmap is a Python loop over every keypoint of the image, so a caller that asks about one image again
+    from pycolmap is a Python loop over the image's observations, so a caller that asks about one image again
     and again (a batch's log of hloc's keys) builds this once per image."""
 
     def __init__(self, image: pycolmap.Image):
-        observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+        observed = [(p.xy, p.point3D_id) for p in image.get_observation_points2D()]
         self.point3D_ids = np.array([pid for _, pid in observed], np.int64)
         self.tree = cKDTree(np.array([xy for xy, _ in observed]).reshape(-1, 2))
 

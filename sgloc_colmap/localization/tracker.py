@@ -166,6 +166,7 @@ class Tracker:
                  source_images: str | Path | None = None):
         self.track_conf = make_track_conf(track)
         self.localizer = Localizer(map_dir, localizer_conf(conf), source_model, source_images)
+        self.localizer.warm_up()
         self.conf = self.localizer.conf
         self.map = self.localizer.map
         self._psnrs: collections.deque[float] = collections.deque(maxlen=self.track_conf.psnr_window)
