@@ -78,7 +78,7 @@ def covisibility_clusters(image_ids: Sequence[int], reconstruction: pycolmap.Rec
                 continue
             visited.add(current)
             clusters[-1].append(current)
-            connected = {el.image_id for p in reconstruction.images[current].points2D if p.has_point3D()
+            connected = {el.image_id for p in reconstruction.images[current].get_observation_points2D()
                          for el in reconstruction.points3D[p.point3D_id].track.elements}
             queue |= (connected & wanted) - visited
     return sorted(clusters, key=len, reverse=True)

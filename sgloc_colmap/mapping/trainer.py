@@ -49,7 +49,7 @@ def observed_points(reconstruction: pycolmap.Reconstruction, views: list[View]) 
     out = {}
     for view in views:
         image = reconstruction.images[view.image_id]
-        ids = [p.point3D_id for p in image.points2D if p.has_point3D()]
+        ids = [p.point3D_id for p in image.get_observation_points2D()]
         if ids:
             out[view.name] = torch.tensor(np.array([reconstruction.points3D[i].xyz for i in ids]), dtype=torch.float32)
     return out

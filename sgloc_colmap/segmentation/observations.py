@@ -63,7 +63,7 @@ class Points3D:
         for image in reconstruction.images.values():
             if not image.has_pose:
                 continue
-            seen = np.array([index[p.point3D_id] for p in image.points2D if p.has_point3D()], np.int64)
+            seen = np.array([index[p.point3D_id] for p in image.get_observation_points2D()], np.int64)
             if len(seen):
                 d = image.projection_center() - xyz[seen]
                 np.add.at(dirs, seen, d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
@@ -103,7 +103,7 @@ def track_observations(
         image = by_name.get(name)
         if image is None:
             raise InputError(f"image {name!r} is not registered in the reconstruction")
-        points = [p for p in image.points2D if p.has_point3D()]
+        points = list(image.get_observation_points2D())
         xy = np.array([p.xy for p in points], np.float64).reshape(-1, 2)
         ids = np.array([p.point3D_id for p in points], np.int64)
         camera = reconstruction.cameras[image.camera_id]
