@@ -8,6 +8,7 @@ calibration matrix of ``sgloc_colmap.io.intrinsics_matrix`` gives keypoint coord
 from __future__ import annotations
 
 import numpy as np
+import pycolmap
 import torch
 from torch import Tensor
 
@@ -56,6 +57,18 @@ def lift(points: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: n
     cam = np.stack([x, y, z], axis=1)
     rot, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
     return (cam - t) @ rot  # R^T (X_cam - t), row-wise
+
+
+def project_through(points3D: np.ndarray, cam_from_world: np.ndarray, camera: pycolmap.Camera,
+                    min_depth: float = 1e-9) -> np.ndarray:
+    """Pixels [N, 2] of world points ``points3D`` [N, 3] in ``camera`` (a pycolmap.Camera, any model) at
+    ``cam_from_world`` [4, 4]; inf for a point not at least ``min_depth`` in front of the camera."""
+    cam = np.asarray(points3D, np.float64).reshape(-1, 3) @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    pixels = np.full((len(cam), 2), np.inf)
+    front = cam[:, 2] > min_depth
+    if front.any():
+        pixels[front] = np.asarray(camera.img_from_cam(cam[front], check_cheirality=False), np.float64).reshape(-1, 2)
+    return pixels
 
 
 def project(points: Tensor, cam_from_world: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:

@@ -72,7 +72,7 @@ from ..io import (
 )
 from .config import LocalizerConf
 from .frame import Frame
-from .geometry import pose_change
+from .geometry import pose_change, project_through
 from .pnp import estimate_pose, refine_pose_weighted, tick
 
 
@@ -388,12 +388,8 @@ def guided_correspondences(photos: ReferencePhotos, query_features: Features, ch
     xyz = np.concatenate([ref.points3D for ref in refs])
     if not len(xyz) or not len(query_features):
         return PhotoMatches.of(query_features, [], [], 0)
-    cam = xyz @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    uv = np.full((len(cam), 2), 1e9)  # far from every keypoint: no match
-    front = cam[:, 2] > 1e-6
-    if front.any():
-        uv[front] = camera.img_from_cam(cam[front], check_cheirality=False)
-    uv[~np.isfinite(uv).all(axis=1)] = 1e9
+    uv = project_through(xyz, cam_from_world, camera, min_depth=1e-6)
+    uv[~np.isfinite(uv).all(axis=1)] = 1e9  # far from every keypoint: no match
     tree = cKDTree(query_features.keypoints.astype(np.float64))
     distance, nearest = tree.query(uv, k=8, distance_upper_bound=window_px)
     within = np.isfinite(distance)  # [P, 8]; out-of-window neighbours are index len(keypoints)
@@ -472,10 +468,7 @@ def refine_by_noise(cam_from_world: np.ndarray, points2D: np.ndarray, points3D: 
     loss follows the query's own noise level rather than a pixel constant."""
     if inliers.sum() < 6:
         return cam_from_world
-    cam = points3D @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    errors = np.full(len(cam), np.inf)
-    front = cam[:, 2] > 1e-9
-    errors[front] = np.linalg.norm(camera.img_from_cam(cam[front], check_cheirality=False) - points2D[front], axis=1)
+    errors = np.linalg.norm(project_through(points3D, cam_from_world, camera) - points2D, axis=1)
     photo = np.arange(len(points2D)) < len(scales)
     groups = np.full(len(points2D), bins)
     sized = scales[inliers[photo]]

@@ -25,7 +25,8 @@ import pycolmap
 
 from .. import logger
 from ..errors import InputError
-from ..io import check_hloc_entries, read_keypoints, read_matches
+from ..io import check_hloc_entries, matrix_from_rigid, read_keypoints, read_matches
+from .geometry import project_through
 
 
 @dataclass
@@ -196,9 +197,5 @@ def inliers_under(log: dict[str, Any], cam_from_world: pycolmap.Rigid3d, camera:
     if not len(log["points3D_ids"]):
         return np.zeros(0, dtype=bool)
     xyz = np.array([reconstruction.points3D[p].xyz for p in log["points3D_ids"]])
-    in_camera = xyz @ cam_from_world.rotation.matrix().T + cam_from_world.translation
-    front = in_camera[:, 2] > 1e-9
-    projected = np.full((len(xyz), 2), np.inf)
-    if front.any():
-        projected[front] = np.asarray(camera.img_from_cam(in_camera[front]), dtype=np.float64).reshape(-1, 2)
-    return front & (np.linalg.norm(projected - log["keypoints_query"], axis=1) <= max_error)
+    projected = project_through(xyz, matrix_from_rigid(cam_from_world), camera)
+    return np.linalg.norm(projected - log["keypoints_query"], axis=1) <= max_error
