@@ -2,8 +2,8 @@
 the localizer matches with: the submaps' renders (:mod:`sgloc_colmap.localization.views`) and the mapping photos'
 features.
 
-    sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|cpu-full|gpu] [--max-side PX]
-              [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
+    sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|cpu-fast|cpu-full|gpu]
+              [--max-side PX] [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
               [--submap-interval M] [--submap-side M] [--no-retrieval | --train-retrieval]
 
 Each stage is its own module (``mapping``, ``submaps``, ``retrieval``) with its own ``main``; this one chains them

@@ -37,6 +37,20 @@ def test_the_full_resolution_mapping_preset_is_the_cpu_schedule_at_768_px():
     assert (full.max_side, full.densify_grad_threshold, full.lambda_depth) == (768, 1e-4, 2.0)
 
 
+def test_the_fast_mapping_preset_densifies_and_resets_as_often_as_cpu_in_half_the_iterations():
+    cpu, fast = mapping_conf("cpu"), mapping_conf("cpu-fast")
+    changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(fast, f.name)}
+    assert changed == {"iterations", "densify_every_iterations"} and fast.iterations == cpu.iterations // 2
+
+    def schedule(conf, when):
+        return [i for i in range(1, conf.iterations + 1) if when(conf, i)]
+
+    for when in (type(cpu).densifies_after, type(cpu).resets_opacity_after):
+        assert [2 * i for i in schedule(fast, when)] == schedule(cpu, when) != []
+    assert schedule(cpu, type(cpu).densifies_after) == [100, 200, 300, 400, 500]  # not at 600, the end of the phase
+    assert schedule(cpu, type(cpu).resets_opacity_after) == [300]
+
+
 def test_localizer_presets_match_by_sift_or_by_disk():
     """The shipped presets: SIFT against the renders, dense SIFT against the photos (their own triangulation),
     thread pools sized to the free cores; pnp+photos-disk matches by DISK + LightGlue and finishes through the

@@ -251,6 +251,20 @@ def test_an_antialiased_map_is_localized_at_the_matchers_resolution(room_map, sp
     assert out.success and t < 0.01 and r < 0.3
 
 
+def test_a_map_for_the_photo_finish_warns_a_localizer_without_photos(room_map, tmp_path, caplog):
+    fast = tmp_path / "map"
+    shutil.copytree(room_map, fast, ignore=shutil.ignore_patterns("cache"))
+    info = json.loads((fast / "map.json").read_text())
+    (fast / "map.json").write_text(json.dumps({**info, "preset": "cpu-fast"}))
+    with caplog.at_level("WARNING"):
+        Localizer(room_map, "pnp")
+        Localizer(fast, "pnp+photos")
+        assert "cpu-fast" not in caplog.text
+        Localizer(fast, "pnp")
+    assert Localizer(fast).map.serves_photo_finish_only and not Localizer(room_map).map.serves_photo_finish_only
+    assert f"{fast}: mapped with the cpu-fast preset, for the photo finish" in caplog.text
+
+
 def test_coarse_renders_are_made_once_and_kept_on_disk(room_map, splat_map, tmp_path):
     """The filter's and the first pnp round's renders of a coarse pose are kept: a second localizer on the same map
     finds them on disk and localizes to the same pose; another near culling or new splats make them again."""

@@ -167,6 +167,17 @@ class MappingConf:
         """Period in iterations of a schedule fraction (at least 1)."""
         return max(1, self.at(fraction))
 
+    def densifies_after(self, i: int) -> bool:
+        """Whether the adaptive density control runs after iteration ``i`` (1-based): every
+        ``densify_every_iterations``, after ``densify_from_fraction`` and, as 3DGS, before (not at)
+        ``densify_until_fraction``."""
+        return (self.at(self.densify_from_fraction) < i < self.at(self.densify_until_fraction)
+                and i % self.densify_every_iterations == 0)
+
+    def resets_opacity_after(self, i: int) -> bool:
+        """Whether the opacities are reset after iteration ``i`` (1-based), within the densification phase."""
+        return i < self.at(self.densify_until_fraction) and i % self.every(self.opacity_reset_every_fraction) == 0
+
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The INRIA / Gaussian Grouping defaults at full resolution with the CUDA backend when gsplat is installed.
@@ -197,6 +208,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 # densification threshold leaves too few Gaussians, hence a lower one, and a stronger depth term
 # (docs/benchmarks.md, Mapping).
 PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "densify_grad_threshold": 1e-4, "lambda_depth": 2.0}
+# The `cpu` schedule in half its iterations, for the photo finish (pnp+photos): densified twice as often, so it
+# densifies and resets as many times. The finish re-estimates the pose from the mapping photos, and its poses hold
+# on such a map; poses from the map alone (pnp) do not (docs/suite.md, "A map for the photo finish").
+PRESETS["cpu-fast"] = {**PRESETS["cpu"], "iterations": 500, "densify_every_iterations": 50}
+# Presets whose maps serve the photo finish only: a localizer without photos warns on them.
+PHOTO_FINISH_PRESETS = ("cpu-fast",)
 
 
 def make_conf(preset: str | dict | MappingConf | None = "cpu", **overrides: Any) -> MappingConf:

@@ -1,7 +1,7 @@
 """``sgloc map``: build a semantic 3DGS map (splats + Gaussian Grouping identities) from a COLMAP project.
 
-    sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|cpu-full|gpu] [--max-side PX]
-              [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
+    sgloc map --colmap SPARSE_DIR --images IMAGE_DIR --out MAP_DIR [--preset cpu|cpu-fast|cpu-full|gpu]
+              [--max-side PX] [--iterations N] [--every N | --image-list FILE] [--seed S] [--resume] [--overwrite]
 
 Every image selected trains; with ``--set holdout_every=N`` every N-th (in name order, starting with the first)
 is held out instead and evaluated at the end.
@@ -100,9 +100,9 @@ def main(
     Args:
         colmap: COLMAP model folder (binary or text); images: the image folder its names are relative to.
         out: map directory.
-        preset: a name of ``PRESETS`` ("cpu", "cpu-full", "gpu"; default: "gpu" with CUDA, else "cpu") or a dict of
-            :class:`MappingConf` fields; ``max_side``, ``iterations``, ``seed`` and ``overrides`` (any
-            MappingConf field) replace the preset's values.
+        preset: a name of ``PRESETS`` ("cpu", "cpu-fast", "cpu-full", "gpu"; default: "gpu" with CUDA, else
+            "cpu") or a dict of :class:`MappingConf` fields; ``max_side``, ``iterations``, ``seed`` and
+            ``overrides`` (any MappingConf field) replace the preset's values.
         every / image_list: map from every n-th registered image, or from those named in an image list file.
         resume: continue from ``out/checkpoints/last.pt``; overwrite: replace the map in ``out``.
 

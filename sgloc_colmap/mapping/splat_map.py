@@ -45,6 +45,7 @@ from ..io import (
     load_reconstruction,
     matrix_from_rigid,
 )
+from .config import PHOTO_FINISH_PRESETS
 from .gaussians import Splats, activate, sh_to_rgb0
 from .identity import IdentityClassifier, predict
 from .ply import params_from_fields, read_ply, write_ply
@@ -307,6 +308,11 @@ class SplatMap:
 
     def __len__(self) -> int:
         return len(self.splats)
+
+    @property
+    def serves_photo_finish_only(self) -> bool:
+        """Whether the map was built with a preset for the photo finish alone (``config.PHOTO_FINISH_PRESETS``)."""
+        return self.info.get("preset") in PHOTO_FINISH_PRESETS
 
     @property
     def sh_degree(self) -> int:

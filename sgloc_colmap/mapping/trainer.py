@@ -228,13 +228,13 @@ class Trainer:
         clock.lap("optimizer")
         if densifying:  # the screen-space gradients (means2d is no parameter: the optimizer left it alone)
             self.density.accumulate(out["meta"], out["ids"], c.absgrad)
-        reset_every = c.every(c.opacity_reset_every_fraction)
-        if densifying and i > c.at(c.densify_from_fraction) and i % c.densify_every_iterations == 0:
-            stats = self.density.step(self.model, c, prune_large=i > reset_every, generator=gen)
+        if c.densifies_after(i):
+            stats = self.density.step(self.model, c, prune_large=i > c.every(c.opacity_reset_every_fraction),
+                                      generator=gen)
             for key, value in dataclasses.asdict(stats).items():
                 self.densify_totals[key] += value
             self.update_filter()
-        if densifying and i % reset_every == 0:
+        if c.resets_opacity_after(i):
             reset_opacities(self.model)
         clock.lap("densification")
         clock.iterations += 1
