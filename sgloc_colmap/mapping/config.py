@@ -167,16 +167,20 @@ class MappingConf:
         """Period in iterations of a schedule fraction (at least 1)."""
         return max(1, self.at(fraction))
 
-    def densifies_after(self, i: int) -> bool:
-        """Whether the adaptive density control runs after iteration ``i`` (1-based): every
-        ``densify_every_iterations``, after ``densify_from_fraction`` and, as 3DGS, before (not at)
+    def densifying_at(self, i: int) -> bool:
+        """Whether iteration ``i`` (1-based) lies in the densification phase: as 3DGS, before (not at)
         ``densify_until_fraction``."""
-        return (self.at(self.densify_from_fraction) < i < self.at(self.densify_until_fraction)
+        return i < self.at(self.densify_until_fraction)
+
+    def densifies_after(self, i: int) -> bool:
+        """Whether the adaptive density control runs after iteration ``i`` (1-based): in the densification phase,
+        after ``densify_from_fraction``, every ``densify_every_iterations``."""
+        return (self.densifying_at(i) and i > self.at(self.densify_from_fraction)
                 and i % self.densify_every_iterations == 0)
 
     def resets_opacity_after(self, i: int) -> bool:
-        """Whether the opacities are reset after iteration ``i`` (1-based), within the densification phase."""
-        return i < self.at(self.densify_until_fraction) and i % self.every(self.opacity_reset_every_fraction) == 0
+        """Whether the opacities are reset after iteration ``i`` (1-based), in the densification phase."""
+        return self.densifying_at(i) and i % self.every(self.opacity_reset_every_fraction) == 0
 
 
 PRESETS: dict[str, dict[str, Any]] = {

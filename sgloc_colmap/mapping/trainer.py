@@ -172,7 +172,7 @@ class Trainer:
         view = self.view_at(it)
         self.model.update_lr(it)
         with_identity = self.classifier is not None
-        densifying = i < c.at(c.densify_until_fraction)  # as 3DGS: nothing at densify_until_fraction itself
+        densifying = c.densifying_at(i)
         background = torch.rand(3, generator=gen).to(self.device) if c.random_background else None
         viewmat, K = view.viewmat(), view.K()
         target = view.rgb().to(self.device)
