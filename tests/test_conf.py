@@ -37,18 +37,26 @@ def test_the_full_resolution_mapping_preset_is_the_cpu_schedule_at_768_px():
     assert (full.max_side, full.densify_grad_threshold, full.lambda_depth) == (768, 1e-4, 2.0)
 
 
-def test_the_fast_mapping_preset_densifies_and_resets_as_often_as_cpu_in_half_the_iterations():
+def test_the_fast_mapping_preset_runs_ten_iterations_a_view_and_densifies_and_resets_as_often_as_cpu():
     cpu, fast = mapping_conf("cpu"), mapping_conf("cpu-fast")
     changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(fast, f.name)}
-    assert changed == {"iterations", "densify_every_iterations"} and fast.iterations == cpu.iterations // 2
+    assert changed == {"iterations_per_view", "min_iterations"}
+    assert cpu.for_views(4) is cpu  # a run of fixed length whatever the views
 
     def schedule(conf, when):
         return [i for i in range(1, conf.iterations + 1) if when(conf, i)]
 
-    for when in (type(cpu).densifies_after, type(cpu).resets_opacity_after):
-        assert [2 * i for i in schedule(fast, when)] == schedule(cpu, when) != []
     assert schedule(cpu, type(cpu).densifies_after) == [100, 200, 300, 400, 500]  # not at 600, the end of the phase
     assert schedule(cpu, type(cpu).resets_opacity_after) == [300]
+    # views -> (iterations, densifications): at least 125, 10 a view, at most cpu's 1000
+    expected = {4: (125, [13, 26, 39, 52, 65]), 12: (125, [13, 26, 39, 52, 65]), 50: (500, [50, 100, 150, 200, 250]),
+                43: (430, [43, 86, 129, 172, 215]), 100: (1000, [100, 200, 300, 400, 500]), 300: (1000, None)}
+    for views, (iterations, densifications) in expected.items():
+        run = fast.for_views(views)
+        assert run.iterations == iterations and run.for_views(views) == run
+        assert schedule(run, type(run).densifies_after) == (densifications or schedule(cpu, type(cpu).densifies_after))
+        assert len(schedule(run, type(run).resets_opacity_after)) == 1
+    assert dataclasses.replace(fast.for_views(100), iterations_per_view=10, min_iterations=125) == fast
 
 
 def test_localizer_presets_match_by_sift_or_by_disk():

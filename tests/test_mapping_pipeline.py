@@ -420,3 +420,17 @@ def test_views_are_undistorted_and_scaled(mapping_project, tmp_path):
         assert view.image.shape == (view.height, view.width, 3) and view.image.dtype == torch.uint8
     assert views[1].camera.focal_length_x == pytest.approx(FOCAL / 2, rel=1e-3)
     assert cv2.imread(str(p["images"] / "view_00.png")).shape[:2] == (HEIGHT, WIDTH)
+
+
+def test_a_run_sized_by_its_views_trains_that_many_iterations_a_training_view(mapping_project, tmp_path):
+    rec = pycolmap.Reconstruction(mapping_project["colmap"])
+    conf = make_conf("cpu", **{**FAST, "identity": False}, iterations_per_view=2, min_iterations=5)
+    views = load_views(rec, mapping_project["images"], select_images(rec), None, conf.holdout_every)
+    trainer = Trainer(conf, views, rec, tmp_path, {})
+    train = len(trainer.train_views)
+    assert 5 < 2 * train < FAST["iterations"] and len(trainer.heldout_views) > 0  # held-out views are not counted
+    assert trainer.conf == conf.for_views(train) and trainer.conf.iterations == 2 * train
+    assert trainer.conf.densify_every_iterations == -(-FAST["densify_every_iterations"] * 2 * train
+                                                       // FAST["iterations"])
+    trainer.train()
+    assert trainer.iteration == 2 * train

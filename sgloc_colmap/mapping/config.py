@@ -8,6 +8,7 @@ INRIA 30k-iteration schedule (densify 500..15000 every 100, reset every 3000, SH
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -29,7 +30,11 @@ class MappingConf:
                                    "out, for the held-out PSNR / SSIM / depth error in map.json.")
     # Optimisation
     iterations: int = doc_field(30_000, "training iterations (one view each); the schedules' fractions are of "
-                                "these.")
+                                "these. With iterations_per_view, the most a run takes.")
+    iterations_per_view: int = doc_field(0, "0: the run is `iterations` long whatever the number of views; n >= 1: "
+                                         "n iterations a training view, at least min_iterations and at most "
+                                         "iterations, densified as many times (MappingConf.for_views).")
+    min_iterations: int = doc_field(1, "the fewest iterations of a run sized by iterations_per_view.")
     seed: int = doc_field(0, "seed of the view order, the initial subset and every random choice of the training.")
     device: str = doc_field("auto", "torch device (auto: CUDA when available, else CPU).")
     num_threads: int | None = doc_field(None, "torch intra-op threads while mapping (None: torch's default).")
@@ -134,8 +139,11 @@ class MappingConf:
 
     def validate(self) -> None:
         """Raise InputError for values that cannot work."""
-        if self.iterations < 1:
-            raise InputError(f"iterations must be >= 1, got {self.iterations}")
+        if self.iterations < 1 or self.min_iterations < 1:
+            raise InputError(f"iterations and min_iterations must be >= 1, got {self.iterations} and "
+                             f"{self.min_iterations}")
+        if self.iterations_per_view < 0:
+            raise InputError(f"iterations_per_view must be >= 0, got {self.iterations_per_view}")
         if self.max_side is not None and self.max_side < 16:
             raise InputError(f"max_side must be >= 16 pixels, got {self.max_side}")
         if not 0 <= self.sh_degree <= 3:
@@ -158,6 +166,16 @@ class MappingConf:
         if below:
             raise InputError(f"periods in iterations must be >= 1 (eval_every_iterations >= 0): {', '.join(below)}")
         check_nested("segmenter", resolve_segmenter_conf, self.segmenter)
+
+    def for_views(self, num_views: int) -> MappingConf:
+        """The run for ``num_views`` training views. With ``iterations_per_view``, that many iterations a view,
+        clamped to [``min_iterations``, ``iterations``], and ``densify_every_iterations`` scaled alike (rounded up),
+        so that the schedule's fractions keep its densifications and opacity resets; without, this conf."""
+        if not self.iterations_per_view:
+            return self
+        n = min(self.iterations, max(self.min_iterations, self.iterations_per_view * num_views))
+        every = -(-self.densify_every_iterations * n // self.iterations)
+        return dataclasses.replace(self, iterations=n, densify_every_iterations=every, iterations_per_view=0)
 
     def at(self, fraction: float) -> int:
         """Iteration number of a schedule fraction."""
@@ -212,10 +230,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 # densification threshold leaves too few Gaussians, hence a lower one, and a stronger depth term
 # (docs/benchmarks.md, Mapping).
 PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "densify_grad_threshold": 1e-4, "lambda_depth": 2.0}
-# The `cpu` schedule in half its iterations, for the photo finish (pnp+photos): densified twice as often, so it
-# densifies and resets as many times. The finish re-estimates the pose from the mapping photos, and its poses hold
-# on such a map; poses from the map alone (pnp) do not (docs/suite.md, "A map for the photo finish").
-PRESETS["cpu-fast"] = {**PRESETS["cpu"], "iterations": 500, "densify_every_iterations": 50}
+# The `cpu` schedule in 10 iterations a view (at least 125, at most cpu's 1000), densified as many times, for the
+# photo finish (pnp+photos). The finish re-estimates the pose from the mapping photos, and its poses hold on such a
+# map; poses from the map alone (pnp) do not (docs/suite.md, "A map for the photo finish").
+PRESETS["cpu-fast"] = {**PRESETS["cpu"], "iterations_per_view": 10, "min_iterations": 125}
 # Presets whose maps serve the photo finish only: a localizer without photos warns on them.
 PHOTO_FINISH_PRESETS = ("cpu-fast",)
 

@@ -141,7 +141,7 @@ def main(
             if resume:
                 trainer.load_checkpoint()
             logger.info(f"Mapping {len(trainer.train_views)} views from {len(trainer.model)} Gaussians, "
-                        f"{conf.iterations} iterations on {trainer.device}")
+                        f"{trainer.conf.iterations} iterations on {trainer.device}")
             trainer.train()
         evaluation = trainer.evaluate()
         ids, confidence, lut, table = trainer.instances()

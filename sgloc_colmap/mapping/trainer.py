@@ -65,7 +65,7 @@ class Trainer:
     """Trains the Gaussians of one map from its views.
 
     Args:
-        conf: the configuration.
+        conf: the configuration (its run sized to the training views, ``MappingConf.for_views``).
         views: training and held-out views (``View.heldout``).
         reconstruction: the COLMAP model (initial points, tracks for the masks).
         map_dir: where checkpoints and masks go.
@@ -75,11 +75,12 @@ class Trainer:
 
     def __init__(self, conf: MappingConf, views: list[View], reconstruction: pycolmap.Reconstruction,
                  map_dir: Path, fingerprint: dict[str, Any], segmenter: Segmenter | None = None):
+        self.train_views = [v for v in views if not v.heldout]
+        self.heldout_views = [v for v in views if v.heldout]
+        conf = conf.for_views(len(self.train_views))
         self.conf, self.reconstruction, self.map_dir = conf, reconstruction, Path(map_dir)
         self.fingerprint = fingerprint
         self.segmenter = segmenter
-        self.train_views = [v for v in views if not v.heldout]
-        self.heldout_views = [v for v in views if v.heldout]
         self.device = resolve_device(conf.device)
         xyz = np.array([p.xyz for p in reconstruction.points3D.values()], dtype=np.float64).reshape(-1, 3)
         rgb = np.array([p.color for p in reconstruction.points3D.values()], dtype=np.float64).reshape(-1, 3) / 255.0
