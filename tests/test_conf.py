@@ -57,6 +57,10 @@ def test_the_fast_mapping_preset_runs_ten_iterations_a_view_and_densifies_and_re
         assert schedule(run, type(run).densifies_after) == (densifications or schedule(cpu, type(cpu).densifies_after))
         assert len(schedule(run, type(run).resets_opacity_after)) == 1
     assert dataclasses.replace(fast.for_views(100), iterations_per_view=10, min_iterations=125) == fast
+    assert mapping_conf("cpu-fast", iterations=300).for_views(50).iterations == 300  # --iterations: the most
+    for field in ({"iterations_per_view": -1}, {"min_iterations": 0}):
+        with pytest.raises(InputError, match=next(iter(field))):
+            mapping_conf("cpu-fast", **field)
 
 
 def test_localizer_presets_match_by_sift_or_by_disk():
