@@ -754,7 +754,7 @@ def test_photo_finish_model_is_triangulated_once_per_source_model(tmp_path, monk
     (source / "images.bin").write_bytes(b"poses")
     calls = []
 
-    def fake_triangulation(model_dir, image_dir, out_dir, conf):
+    def fake_triangulation(model_dir, image_dir, out_dir, conf, extract_image=None):
         calls.append((Path(model_dir), conf))
         if conf == "broken":
             raise KeyboardInterrupt
@@ -774,6 +774,25 @@ def test_photo_finish_model_is_triangulated_once_per_source_model(tmp_path, monk
     assert sorted(p.name for p in folder.iterdir()) == sorted([first.name, other.name])  # nothing half-made
     with pytest.raises(InputError, match="source COLMAP model is missing"):
         triangulated_reference(tmp_path / "nowhere", images, folder, "sift")
+
+
+def test_the_finish_reference_and_the_finish_extract_each_photo_once(mapping_project, tmp_path):
+    """The triangulation of the finish's reference takes its photo features from the cache that the finish then
+    reads: one extraction a photo for both, and every observation of the model is a keypoint of those features."""
+    from sgloc_colmap.localization.photos import PhotoFeatureCache, ReferencePhotos, triangulated_reference
+
+    cache = PhotoFeatureCache(tmp_path / "photo_features")
+    folder, made = triangulated_reference(mapping_project["colmap"], mapping_project["images"], tmp_path / "reference",
+                                          "sift", cache)
+    model = pycolmap.Reconstruction(str(folder))
+    assert made and model.num_points3D() > 0 and cache.extracted == model.num_reg_images()
+    photos = ReferencePhotos(model, mapping_project["images"], cache=cache)
+    for image in photos.images:
+        feats = photos.features(image, "sift", 0.1)
+        observed = np.array([p.xy for p in image.points2D if p.has_point3D()])
+        gaps = np.linalg.norm(observed[:, None] - feats.features.keypoints[None], axis=-1).min(axis=1)
+        assert len(observed) > 0 and gaps.max() < 1e-3 and (feats.point3D_ids >= 0).any()
+    assert cache.extracted == len(photos.images) == photos.extracted  # read back, not extracted again
 
 
 def test_photo_finish_without_photos_keeps_the_render_based_pose(room_map, splat_map):

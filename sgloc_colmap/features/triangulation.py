@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +98,7 @@ def main(
     max_error: float = 4.0,
     min_num_matches: int = 15,
     max_side: int | None = None,
+    extract_image: Callable[[Path, pycolmap.Image], Features] | None = None,
 ) -> pycolmap.Reconstruction:
     """Triangulate ``model_dir`` (poses, no points needed) with features from ``image_dir`` into ``out_dir``.
 
@@ -105,7 +106,12 @@ def main(
         conf: feature preset of ``sgloc_colmap.features.confs`` (or a dict).
         max_error: epipolar (Sampson) threshold in pixels for a match to be kept.
         max_side: downscale images to this longer side for extraction (keypoints are scaled back).
+        extract_image: the features of a registered image from its file's path (full-resolution pixels, as
+            ``extract`` gives them with ``conf``), e.g. a cache's, instead of extracting them here; not with
+            ``max_side``.
     """
+    if extract_image is not None and max_side is not None:
+        raise ValueError("extract_image gives full-resolution features: not with max_side")
     model_dir, image_dir, out_dir = Path(model_dir), Path(image_dir), Path(out_dir)
     reference = load_reconstruction(model_dir)
     images = registered_images(reference)
@@ -119,6 +125,9 @@ def main(
 
     features: dict[int, Features] = {}
     for image in tqdm(images, desc="extract", unit="img"):
+        if extract_image is not None:
+            features[image.image_id] = extract_image(image_dir / image.name, image)
+            continue
         pixels, camera = load_image(image_dir / image.name, image.camera, max_side=max_side)
         feats = extract(pixels, conf)
         scale = np.array([image.camera.width / camera.width, image.camera.height / camera.height])

@@ -34,7 +34,7 @@ from .filtering import candidate_psnrs, keep_mask
 from .frame import Frame
 from .geometry import pose_change
 from .icomma import refine_icomma
-from .photos import ReferencePhotos, finish_with_photos, triangulated_reference
+from .photos import PhotoFeatureCache, ReferencePhotos, finish_with_photos, triangulated_reference
 from .pnp import refine_pnp
 from .records import Localization, PoseCandidate
 from .rendering import psnr, render_numpy
@@ -102,15 +102,20 @@ class Localizer:
         return self._retriever
 
     @functools.cached_property
+    def photo_features(self) -> PhotoFeatureCache:
+        """The mapping photos' features, shared by the finish's triangulated reference and its matching
+        (``MAP_DIR/cache/photo_features/``; in memory only without ``execution.photo_disk_cache``)."""
+        return PhotoFeatureCache(self.map_dir / PHOTOS_CACHE if self.conf.execution.photo_disk_cache else None)
+
+    @functools.cached_property
     def reference_photos(self) -> ReferencePhotos | str:
         """The mapping photos for the photo finish, or why there are none (loaded on first use)."""
         names = {im.name for im in self.map.reference.images.values()}
         try:
-            cache = self.map_dir / PHOTOS_CACHE if self.conf.execution.photo_disk_cache else None
             model, image_dir = self.source
             if self.triangulates_photo_reference:
                 model, _ = self.photo_reference()
-            return ReferencePhotos.from_source(self.map.info, names, model, image_dir, cache_dir=cache)
+            return ReferencePhotos.from_source(self.map.info, names, model, image_dir, cache=self.photo_features)
         except InputError as e:
             logger.warning(f"localize: no photo finish ({e})")
             return str(e)
@@ -138,7 +143,7 @@ class Localizer:
             raise InputError("the map's source image folder is missing", Path(image_dir))
         try:
             return triangulated_reference(model, image_dir, self.map_dir / PHOTO_REFERENCE,
-                                          self.conf.finish_features)
+                                          self.conf.finish_features, self.photo_features)
         except OSError as e:  # e.g. a read-only map
             raise InputError(f"cannot write the photo finish's model under {self.map_dir / PHOTO_REFERENCE} ({e})")
 
@@ -179,7 +184,7 @@ class Localizer:
         (``MAP_DIR/cache/photo_features/``), as hloc extracts its reference features once; ``precomputed.json``
         there says how many and how long it took to extract them. Returns that record (``{"photos", "extracted",
         "seconds"}``, or ``{"skipped": why}`` where the map has no photos to finish with)."""
-        start, triangulated = time.perf_counter(), False
+        start, triangulated, before = time.perf_counter(), False, self.photo_features.extracted
         if self.triangulates_photo_reference:
             try:  # timed here rather than inside the first use of reference_photos
                 _, triangulated = self.photo_reference()
@@ -188,7 +193,6 @@ class Localizer:
         photos = self.reference_photos
         if isinstance(photos, str) or not self.conf.execution.photo_disk_cache:
             return {"skipped": photos if isinstance(photos, str) else "execution.photo_disk_cache is off"}
-        before = photos.extracted
         for image in photos.images:
             photos.features(image, self.conf.finish_features, self.conf.finish.association_px)
         record = {"photos": len(photos.images), "extracted": photos.extracted - before, "triangulated": triangulated,

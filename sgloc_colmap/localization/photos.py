@@ -115,12 +115,13 @@ def conf_digest(conf: str | dict[str, Any]) -> str:
 
 
 def triangulated_reference(source_model: str | Path, image_dir: str | Path, folder: str | Path,
-                           conf: str | dict[str, Any]) -> tuple[Path, bool]:
+                           conf: str | dict[str, Any], features: PhotoFeatureCache | None = None) -> tuple[Path, bool]:
     """The COLMAP model of the finish for features of ``conf``: the poses of ``source_model`` triangulated with
     them (:mod:`sgloc_colmap.features.triangulation`: pairs from the poses, the matches the poses confirm, the
     triangulation with the poses fixed; hloc's reference build), so that every photo keypoint the finish extracts
     with ``conf`` that observes a point is one of the model's observations. Kept in ``folder/<conf digest>/`` with
     the version of the source model it was made from (``source.json``), and made again when that model changes.
+    The photos' features come from ``features`` when given (and stay there for the finish's matching).
     Returns (its folder, whether it was made by this call).
 
     Raises:
@@ -146,7 +147,8 @@ def triangulated_reference(source_model: str | Path, image_dir: str | Path, fold
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
     try:
-        triangulate(source_model, image_dir, partial, conf=conf)  # writes the model there
+        extract_image = None if features is None else lambda path, image: features.get(path, image, conf)
+        triangulate(source_model, image_dir, partial, conf=conf, extract_image=extract_image)  # writes the model
         atomic_write(partial / "source.json", version)
         if not current():
             shutil.rmtree(out, ignore_errors=True)
@@ -183,6 +185,51 @@ class PhotoFeatures:
         return PhotoFeatures(self.features.subset(keep), self.point3D_ids[keep], self.points3D[keep])
 
 
+class PhotoFeatureCache:
+    """The features of photos by conf, extracted once: kept in ``cache_dir/<conf digest>/<image name>.npz`` (the conf
+    in ``<conf digest>/conf.json``; an entry is used only for the same file, by size and time, and the same weight
+    files, else replaced); None: not kept. The photo finish's triangulated reference and its matching share one, so
+    that a photo is extracted once for both."""
+
+    def __init__(self, cache_dir: str | Path | None = None):
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.extracted = 0  # photos whose features were extracted (not read from the disk cache)
+
+    def folder(self, conf: str | dict[str, Any]) -> Path | None:
+        """The disk cache's folder for features of ``conf`` (None: memory only): one per conf, so that each photo
+        has one entry per conf, which a replaced photo overwrites."""
+        if self.cache_dir is None:
+            return None
+        return self.cache_dir / conf_digest(conf)
+
+    def get(self, path: Path, image: pycolmap.Image, conf: str | dict[str, Any]) -> Features:
+        """The features of ``image``'s photo at ``path`` (full-resolution pixels) from the disk cache when its
+        entry was made from this file with these weights, else extracted (and stored there, replacing a stale
+        entry)."""
+        folder = self.folder(conf)
+        cached = None if folder is None else folder / f"{image.name}.npz"
+        version = ""
+        if cached is not None and path.is_file():
+            stat = path.stat()  # a replaced photo has another size or time
+            version = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, extractor_version(conf)])
+            arrays = read_entry(cached, version)
+            if arrays is not None:
+                return Features.from_arrays(arrays)
+        pixels, _ = load_image(path, image.camera)
+        feats = extract(pixels, conf)
+        self.extracted += 1
+        if cached is not None:
+            try:
+                conf_file = folder / "conf.json"
+                if not conf_file.is_file():  # says which conf a folder holds, for whoever cleans the cache
+                    atomic_write(conf_file, json.dumps(conf, indent=1, sort_keys=True))
+                write_entry(cached, version, feats.arrays())
+            except OSError as e:  # a read-only map: memory only
+                logger.warning(f"photo features cache: cannot write {cached} ({e}); not caching on disk")
+                self.cache_dir = None
+        return feats
+
+
 class ReferencePhotos:
     """The mapping photos of a map: their COLMAP model (cameras at full resolution, poses, 3D points) and folder.
 
@@ -191,16 +238,15 @@ class ReferencePhotos:
         names: the photos to use (default: every registered image of the model);
         max_cached: features of at most this many photos are kept in memory, the least recently used dropped first
             (DISK: ~1 MB per photo; a batch's queries mostly reuse the photos of their neighbours);
-        cache_dir: folder where each photo's features are also stored on disk (``<conf digest>/<image name>.npz``,
-            the conf in ``<conf digest>/conf.json``; an entry is used only for the same file, by size and time, and
-            the same weight files, else replaced), as hloc keeps its reference features, so another run or
-            ``--resume`` does not extract them again; None: memory only.
+        cache_dir: folder where each photo's features are also stored on disk (:class:`PhotoFeatureCache`), as hloc
+            keeps its reference features, so another run or ``--resume`` does not extract them again; None: memory
+            only; cache: a :class:`PhotoFeatureCache` to share instead (``cache_dir`` is then ignored).
     Raises:
         InputError: the model has no 3D points, or none of ``names`` is registered in it.
     """
 
     def __init__(self, model: pycolmap.Reconstruction, image_dir: str | Path, names: set[str] | None = None,
-                 max_cached: int = 512, cache_dir: str | Path | None = None):
+                 max_cached: int = 512, cache_dir: str | Path | None = None, cache: PhotoFeatureCache | None = None):
         if model.num_points3D() == 0:
             raise InputError("the map's COLMAP model has no 3D points to finish with photos")
         self.model, self.image_dir = model, Path(image_dir)
@@ -210,12 +256,20 @@ class ReferencePhotos:
         self.centers = np.stack([im.projection_center() for im in self.images])
         self.directions = np.stack([im.viewing_direction() for im in self.images])
         self._features: OrderedDict[tuple[str, str], PhotoFeatures] = OrderedDict()
-        self.max_cached, self.cache_dir = max_cached, None if cache_dir is None else Path(cache_dir)
-        self.extracted = 0  # photos whose features were extracted (not read from the disk cache)
+        self.max_cached, self.cache = max_cached, cache or PhotoFeatureCache(cache_dir)
+
+    @property
+    def cache_dir(self) -> Path | None:
+        return self.cache.cache_dir
+
+    @property
+    def extracted(self) -> int:
+        """Photos whose features were extracted (not read from the disk cache), by this object's cache."""
+        return self.cache.extracted
 
     @classmethod
     def from_source(cls, info: dict[str, Any], names: set[str], model: str | Path | None = None,
-                    image_dir: str | Path | None = None, cache_dir: str | Path | None = None) -> ReferencePhotos:
+                    image_dir: str | Path | None = None, cache: PhotoFeatureCache | None = None) -> ReferencePhotos:
         """The photos of a map from its ``map.json`` ``info`` (``source``), or from the given model and folder."""
         source = info.get("source", {})
         model, image_dir = model or source.get("colmap"), image_dir or source.get("images")
@@ -223,7 +277,7 @@ class ReferencePhotos:
             raise InputError("the map does not record its source COLMAP model and images")
         if not Path(image_dir).is_dir():
             raise InputError("the map's source image folder is missing", Path(image_dir))
-        return cls(load_reconstruction(model), image_dir, names, cache_dir=cache_dir)
+        return cls(load_reconstruction(model), image_dir, names, cache=cache)
 
     def nearest(self, cam_from_world: np.ndarray, count: int, max_angle: float) -> list[pycolmap.Image]:
         """Up to ``count`` photos nearest to the camera of ``cam_from_world`` [4, 4] (by centre), among those
@@ -261,47 +315,13 @@ class ReferencePhotos:
         if key in self._features:
             self._features.move_to_end(key)
             return self._features[key]
-        feats = self._extract(image, conf)
+        feats = self.cache.get(self.image_dir / image.name, image, conf)
         scale = image.camera.width / extraction_size(image.camera.width, image.camera.height, conf)[0]
         point_ids = associate_points3D(feats.keypoints, image, tolerance_px * scale)
         self._features[key] = out = PhotoFeatures.of(feats, point_ids, self.model)
         while len(self._features) > self.max_cached:
             self._features.popitem(last=False)
         return out
-
-    def _cache_folder(self, conf: str | dict[str, Any]) -> Path | None:
-        """The disk cache's folder for features of ``conf`` (None: memory only): one per conf, so that each photo
-        has one entry per conf, which a replaced photo overwrites."""
-        if self.cache_dir is None:
-            return None
-        return self.cache_dir / conf_digest(conf)
-
-    def _extract(self, image: pycolmap.Image, conf: str | dict[str, Any]) -> Features:
-        """The photo's features from the disk cache when its entry was made from this file with these weights,
-        else extracted (and stored there, replacing a stale entry)."""
-        path = self.image_dir / image.name
-        folder = self._cache_folder(conf)
-        cached = None if folder is None else folder / f"{image.name}.npz"
-        version = ""
-        if cached is not None and path.is_file():
-            stat = path.stat()  # a replaced photo has another size or time
-            version = json.dumps([str(path.resolve()), stat.st_size, stat.st_mtime_ns, extractor_version(conf)])
-            arrays = read_entry(cached, version)
-            if arrays is not None:
-                return Features.from_arrays(arrays)
-        pixels, _ = load_image(path, image.camera)
-        feats = extract(pixels, conf)
-        self.extracted += 1
-        if cached is not None:
-            try:
-                conf_file = folder / "conf.json"
-                if not conf_file.is_file():  # says which conf a folder holds, for whoever cleans the cache
-                    atomic_write(conf_file, json.dumps(conf, indent=1, sort_keys=True))
-                write_entry(cached, version, feats.arrays())
-            except OSError as e:  # a read-only map: memory only
-                logger.warning(f"photo features cache: cannot write {cached} ({e}); not caching on disk")
-                self.cache_dir = None
-        return feats
 
 
 @dataclass
