@@ -240,7 +240,8 @@ class ReferencePhotos:
             (DISK: ~1 MB per photo; a batch's queries mostly reuse the photos of their neighbours);
         cache_dir: folder where each photo's features are also stored on disk (:class:`PhotoFeatureCache`), as hloc
             keeps its reference features, so another run or ``--resume`` does not extract them again; None: memory
-            only; cache: a :class:`PhotoFeatureCache` to share instead (``cache_dir`` is then ignored).
+            only;
+        cache: a :class:`PhotoFeatureCache` to share instead of one of ``cache_dir`` (which is then ignored).
     Raises:
         InputError: the model has no 3D points, or none of ``names`` is registered in it.
     """
@@ -256,10 +257,12 @@ class ReferencePhotos:
         self.centers = np.stack([im.projection_center() for im in self.images])
         self.directions = np.stack([im.viewing_direction() for im in self.images])
         self._features: OrderedDict[tuple[str, str], PhotoFeatures] = OrderedDict()
-        self.max_cached, self.cache = max_cached, cache or PhotoFeatureCache(cache_dir)
+        self.max_cached = max_cached
+        self.cache = cache if cache is not None else PhotoFeatureCache(cache_dir)
 
     @property
     def cache_dir(self) -> Path | None:
+        """The disk cache's folder (None: memory only)."""
         return self.cache.cache_dir
 
     @property
@@ -269,15 +272,17 @@ class ReferencePhotos:
 
     @classmethod
     def from_source(cls, info: dict[str, Any], names: set[str], model: str | Path | None = None,
-                    image_dir: str | Path | None = None, cache: PhotoFeatureCache | None = None) -> ReferencePhotos:
-        """The photos of a map from its ``map.json`` ``info`` (``source``), or from the given model and folder."""
+                    image_dir: str | Path | None = None, cache_dir: str | Path | None = None,
+                    cache: PhotoFeatureCache | None = None) -> ReferencePhotos:
+        """The photos of a map from its ``map.json`` ``info`` (``source``), or from the given model and folder;
+        ``cache_dir`` / ``cache`` as the constructor's."""
         source = info.get("source", {})
         model, image_dir = model or source.get("colmap"), image_dir or source.get("images")
         if not model or not image_dir:
             raise InputError("the map does not record its source COLMAP model and images")
         if not Path(image_dir).is_dir():
             raise InputError("the map's source image folder is missing", Path(image_dir))
-        return cls(load_reconstruction(model), image_dir, names, cache=cache)
+        return cls(load_reconstruction(model), image_dir, names, cache_dir=cache_dir, cache=cache)
 
     def nearest(self, cam_from_world: np.ndarray, count: int, max_angle: float) -> list[pycolmap.Image]:
         """Up to ``count`` photos nearest to the camera of ``cam_from_world`` [4, 4] (by centre), among those
