@@ -104,7 +104,8 @@ class Localizer:
     @functools.cached_property
     def photo_features(self) -> PhotoFeatureCache:
         """The mapping photos' features, shared by the finish's triangulated reference and its matching
-        (``MAP_DIR/cache/photo_features/``; in memory only without ``execution.photo_disk_cache``)."""
+        (``MAP_DIR/cache/photo_features/``; without ``execution.photo_disk_cache`` nothing is kept, and each
+        extracts its own)."""
         return PhotoFeatureCache(self.map_dir / PHOTOS_CACHE if self.conf.execution.photo_disk_cache else None)
 
     @functools.cached_property

@@ -196,7 +196,7 @@ class PhotoFeatureCache:
         self.extracted = 0  # photos whose features were extracted (not read from the disk cache)
 
     def folder(self, conf: str | dict[str, Any]) -> Path | None:
-        """The disk cache's folder for features of ``conf`` (None: memory only): one per conf, so that each photo
+        """The disk cache's folder for features of ``conf`` (None: nothing kept): one per conf, so that each photo
         has one entry per conf, which a replaced photo overwrites."""
         if self.cache_dir is None:
             return None
