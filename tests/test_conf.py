@@ -12,6 +12,7 @@ from sgloc_colmap.errors import InputError
 from sgloc_colmap.localization import PRESETS, LocalizerConf
 from sgloc_colmap.localization import make_conf as localizer_conf
 from sgloc_colmap.mapping import make_conf as mapping_conf
+from sgloc_colmap.mapping.config import LEARNING_RATES
 from sgloc_colmap.retrieval import make_retrieval_conf
 from sgloc_colmap.segmentation.association import AssociationConf
 from sgloc_colmap.submaps import make_submap_conf
@@ -33,30 +34,41 @@ def test_every_stage_takes_a_preset_a_dict_or_an_instance():
 def test_the_full_resolution_mapping_preset_is_the_cpu_schedule_at_768_px():
     cpu, full = mapping_conf("cpu"), mapping_conf("cpu-full")
     changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(full, f.name)}
-    assert changed == {"max_side", "densify_grad_threshold", "lambda_depth"}
+    assert changed == {"max_side", "densify_grad_threshold", "lambda_depth", "iterations_per_view", "min_iterations"}
     assert (full.max_side, full.densify_grad_threshold, full.lambda_depth) == (768, 1e-4, 2.0)
+    assert full.for_views(4) is full  # 1000 iterations whatever the views
 
 
-def test_the_fast_mapping_preset_runs_ten_iterations_a_view_and_densifies_and_resets_as_often_as_cpu():
+def test_the_cpu_presets_size_their_runs_by_the_views_and_lengthen_the_steps_of_a_shorter_run():
     cpu, fast = mapping_conf("cpu"), mapping_conf("cpu-fast")
     changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(fast, f.name)}
     assert changed == {"iterations_per_view", "min_iterations"}
-    assert cpu.for_views(4) is cpu  # a run of fixed length whatever the views
+    assert (cpu.iterations_per_view, cpu.min_iterations, fast.iterations_per_view, fast.min_iterations) == (
+        50, 250, 10, 125)
 
     def schedule(conf, when):
         return [i for i in range(1, conf.iterations + 1) if when(conf, i)]
 
-    assert schedule(cpu, type(cpu).densifies_after) == [100, 200, 300, 400, 500]  # not at 600, the end of the phase
-    assert schedule(cpu, type(cpu).resets_opacity_after) == [300]
-    # views -> (iterations, densifications): at least 125, 10 a view, at most cpu's 1000
-    expected = {4: (125, [13, 26, 39, 52, 65]), 12: (125, [13, 26, 39, 52, 65]), 50: (500, [50, 100, 150, 200, 250]),
-                43: (430, [43, 86, 129, 172, 215]), 100: (1000, [100, 200, 300, 400, 500]), 300: (1000, None)}
-    for views, (iterations, densifications) in expected.items():
-        run = fast.for_views(views)
-        assert run.iterations == iterations and run.for_views(views) == run
-        assert schedule(run, type(run).densifies_after) == (densifications or schedule(cpu, type(cpu).densifies_after))
-        assert len(schedule(run, type(run).resets_opacity_after)) == 1
-    assert dataclasses.replace(fast.for_views(100), iterations_per_view=10, min_iterations=125) == fast
+    whole = cpu.for_views(20)
+    assert dataclasses.replace(whole, iterations_per_view=50, min_iterations=250) == cpu  # the rates as given
+    assert schedule(whole, type(cpu).densifies_after) == [100, 200, 300, 400, 500]  # not at 600, the phase's end
+    assert schedule(whole, type(cpu).resets_opacity_after) == [300]
+    # views -> (iterations, densifications), each preset's clamp of its iterations a view to [min, cpu's 1000]
+    expected = [
+        (cpu, {4: (250, [25, 50, 75, 100, 125]), 10: (500, [50, 100, 150, 200, 250]), 43: (1000, None)}),
+        (fast, {4: (125, [13, 26, 39, 52, 65]), 12: (125, [13, 26, 39, 52, 65]), 50: (500, [50, 100, 150, 200, 250]),
+                43: (430, [43, 86, 129, 172, 215]), 100: (1000, None), 300: (1000, None)})]
+    for preset, runs in expected:
+        for views, (iterations, densifications) in runs.items():
+            run = preset.for_views(views)
+            assert run.iterations == iterations and run.for_views(views) == run
+            assert schedule(run, type(run).densifies_after) == (densifications
+                                                                 or schedule(whole, type(cpu).densifies_after))
+            assert len(schedule(run, type(run).resets_opacity_after)) == 1
+            for name in LEARNING_RATES:  # as many times longer steps as the run is shorter
+                assert getattr(run, name) == pytest.approx(getattr(preset, name) * 1000 / iterations), name
+    kept = mapping_conf("cpu", scale_lr_to_run=False).for_views(4)
+    assert kept.iterations == 250 and all(getattr(kept, name) == getattr(cpu, name) for name in LEARNING_RATES)
     assert mapping_conf("cpu-fast", iterations=300).for_views(50).iterations == 300  # --iterations: the most
     for field in ({"iterations_per_view": -1}, {"min_iterations": 0}):
         with pytest.raises(InputError, match=next(iter(field))):

@@ -18,6 +18,7 @@ import sgloc_colmap.mapping.trainer as trainer_module
 from sgloc_colmap.errors import InputError
 from sgloc_colmap.io.depth_maps import write_depth_map
 from sgloc_colmap.mapping import FORMAT_VERSION, SplatMap, add_arguments, main, make_conf, run_from_args
+from sgloc_colmap.mapping.config import LEARNING_RATES
 from sgloc_colmap.mapping.dataset import load_depth, load_views, resolve_depth_maps, select_images
 from sgloc_colmap.mapping.losses import dense_depth_errors, photometric_loss
 from sgloc_colmap.mapping.ply import read_ply
@@ -174,6 +175,8 @@ def test_map_directory_and_splatmap(built_map, mapping_project):
     assert 0 <= saved["evaluation"]["heldout_depth_error"] < 0.1
     assert all(row["depth_error"] is not None for row in saved["evaluation"]["per_view"])
     assert saved["configuration"]["iterations"] == 60 and saved["training"]["iterations"] == 60
+    # the whole run (cpu's 50 iterations a view reach --iterations): the rates as given, recorded
+    assert saved["training"]["learning_rates"] == {name: saved["configuration"][name] for name in LEARNING_RATES}
 
     splat_map = SplatMap.load(out)
     assert len(splat_map) == info["training"]["num_gaussians"]
@@ -430,6 +433,11 @@ def test_a_run_sized_by_its_views_trains_that_many_iterations_a_training_view(ma
     train = len(trainer.train_views)
     assert 5 < 2 * train < FAST["iterations"] and len(trainer.heldout_views) > 0  # held-out views are not counted
     assert trainer.conf == conf.for_views(train) and trainer.conf.iterations == 2 * train
+    scale = FAST["iterations"] / (2 * train)  # the shorter run's longer steps, in its optimizer
+    lrs = {group["name"]: group["lr"] for group in trainer.model.optimizer.param_groups}
+    assert lrs["opacities"] == pytest.approx(conf.opacity_lr * scale)
+    assert lrs["sh0"] == pytest.approx(conf.feature_lr * scale)
+    assert trainer.model.update_lr(0) == pytest.approx(conf.position_lr_init * scale * trainer.model.extent)
     assert trainer.conf.densify_every_iterations == -(-FAST["densify_every_iterations"] * 2 * train
                                                        // FAST["iterations"])
     trainer.train()

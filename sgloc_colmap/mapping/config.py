@@ -16,6 +16,10 @@ from ..conf import build_conf, check_nested, doc_field
 from ..errors import InputError
 from ..segmentation.segmenters import resolve_segmenter_conf
 
+# every learning rate of a run, which a run sized by its views scales (MappingConf.scale_lr_to_run)
+LEARNING_RATES = ("position_lr_init", "position_lr_final", "feature_lr", "opacity_lr", "scaling_lr", "rotation_lr",
+                  "identity_lr", "classifier_lr")
+
 
 @dataclass
 class MappingConf:
@@ -35,6 +39,10 @@ class MappingConf:
                                          "n iterations a training view, at least min_iterations and at most "
                                          "iterations, densified as many times (MappingConf.for_views).")
     min_iterations: int = doc_field(1, "the fewest iterations of a run sized by iterations_per_view.")
+    scale_lr_to_run: bool = doc_field(True, "a run sized by iterations_per_view to n < iterations iterations "
+                                      "multiplies every learning rate (LEARNING_RATES) by iterations / n: Adam moves "
+                                      "a parameter about one learning rate a step, so fewer steps must be longer to "
+                                      "go as far; False: the rates as given.")
     seed: int = doc_field(0, "seed of the view order, the initial subset and every random choice of the training.")
     device: str = doc_field("auto", "torch device (auto: CUDA when available, else CPU).")
     num_threads: int | None = doc_field(None, "torch intra-op threads while mapping (None: torch's default).")
@@ -169,13 +177,16 @@ class MappingConf:
 
     def for_views(self, num_views: int) -> MappingConf:
         """The run for ``num_views`` training views. With ``iterations_per_view``, that many iterations a view,
-        clamped to [``min_iterations``, ``iterations``], and ``densify_every_iterations`` scaled alike (rounded up),
-        so that the schedule's fractions keep its densifications and opacity resets; without, this conf."""
+        clamped to [``min_iterations``, ``iterations``], ``densify_every_iterations`` scaled alike (rounded up), so
+        that the schedule's fractions keep its densifications and opacity resets, and with ``scale_lr_to_run`` the
+        learning rates scaled by ``iterations`` / the run's; without, this conf."""
         if not self.iterations_per_view:
             return self
         n = min(self.iterations, max(self.min_iterations, self.iterations_per_view * num_views))
         every = -(-self.densify_every_iterations * n // self.iterations)
-        return dataclasses.replace(self, iterations=n, densify_every_iterations=every, iterations_per_view=0)
+        scale = self.iterations / n if self.scale_lr_to_run else 1.0
+        rates = {name: getattr(self, name) * scale for name in LEARNING_RATES}
+        return dataclasses.replace(self, iterations=n, densify_every_iterations=every, iterations_per_view=0, **rates)
 
     def at(self, fraction: float) -> int:
         """Iteration number of a schedule fraction."""
@@ -208,6 +219,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "max_side": 384,
         "iterations": 1000,
+        # a map of few views needs fewer (longer) steps; 25 a view leave castle's 10-view maps behind
+        # (docs/suite.md, "A schedule sized by the views")
+        "iterations_per_view": 50,
+        "min_iterations": 250,
         "sh_degree": 1,
         "sh_increase_every_fraction": 0.25,
         # a short schedule leaves the depth far off without a strong depth term (docs/benchmarks.md, Mapping)
@@ -228,8 +243,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 # The `cpu` schedule at up to 768 px (the Strecha and 7-Scenes photos' own size): at that size the default
 # densification threshold leaves too few Gaussians, hence a lower one, and a stronger depth term
-# (docs/benchmarks.md, Mapping).
-PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "densify_grad_threshold": 1e-4, "lambda_depth": 2.0}
+# (docs/benchmarks.md, Mapping), measured at 1000 iterations whatever the views.
+PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "densify_grad_threshold": 1e-4, "lambda_depth": 2.0,
+                       "iterations_per_view": 0, "min_iterations": 1}
 # The `cpu` schedule in 10 iterations a view (at least 125, at most cpu's 1000), densified as many times, for the
 # photo finish (pnp+photos). The finish re-estimates the pose from the mapping photos, and its poses hold on such a
 # map; poses from the map alone (pnp) do not (docs/suite.md, "A map for the photo finish").

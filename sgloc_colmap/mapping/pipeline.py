@@ -27,7 +27,7 @@ from ..errors import InputError
 from ..io import check_writable, exclusive, load_reconstruction, registered_images
 from ..segmentation import Segmenter, make_segmenter
 from ..threads import limit_threads
-from .config import PRESETS, make_conf
+from .config import LEARNING_RATES, PRESETS, make_conf
 from .dataset import check_project, load_views, resolve_depth_maps, select_images
 from .splat_map import CLASSIFIER, FORMAT_VERSION, INSTANCES, MAP_JSON, REFERENCE, SPLATS, reference_model, write_map
 from .trainer import CHECKPOINT, Trainer
@@ -160,7 +160,9 @@ def main(
                        "heldout": [v.name for v in trainer.heldout_views],
                        "width": views[0].width, "height": views[0].height},
             "training": {
-                "iterations": trainer.iteration, "train_seconds": round(trainer.elapsed, 2),
+                "iterations": trainer.iteration,
+                "learning_rates": {name: getattr(trainer.conf, name) for name in LEARNING_RATES},
+                "train_seconds": round(trainer.elapsed, 2),
                 "seconds_per_iteration": round(trainer.elapsed / max(trainer.iteration, 1), 4),
                 "wall_seconds_this_session": round(time.perf_counter() - start, 2),
                 "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
