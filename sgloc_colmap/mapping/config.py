@@ -248,7 +248,7 @@ PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "densify_grad_threshol
                        "iterations_per_view": 0, "min_iterations": 1}
 # The `cpu` schedule in 10 iterations a view (at least 125, at most cpu's 1000), densified as many times, for the
 # photo finish (pnp+photos). The finish re-estimates the pose from the mapping photos, and its poses hold on such a
-# map; poses from the map alone (pnp) do not (docs/suite.md, "A map for the photo finish").
+# map; poses from the map alone (pnp) do not on every scene (docs/suite.md, "A map for the photo finish").
 PRESETS["cpu-fast"] = {**PRESETS["cpu"], "iterations_per_view": 10, "min_iterations": 125}
 # Presets whose maps serve the photo finish only: a localizer without photos warns on them.
 PHOTO_FINISH_PRESETS = ("cpu-fast",)

@@ -196,7 +196,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="configuration preset (default: gpu with CUDA, else cpu)")
     parser.add_argument("--max-side", type=int, default=None, help="longer image side for training, pixels")
     parser.add_argument("--iterations", type=int, default=None,
-                        help="training iterations (a preset sized by its views, cpu-fast: the most)")
+                        help="training iterations (cpu and cpu-fast size a run by its views: the most)")
     subset = parser.add_mutually_exclusive_group()
     subset.add_argument("--every", type=int, default=None, help="map from every n-th registered image")
     subset.add_argument("--image-list", type=Path, default=None, help="map from the images named in this file")
