@@ -72,7 +72,7 @@ class Localizer:
         self.map = SplatMap.load(self.map_dir, device=self.conf.execution.device)
         if self.map.serves_photo_finish_only and not self.conf.photos:
             logger.warning(f"{self.map_dir}: mapped with the {self.map.info['preset']} preset, for the photo finish; "
-                           "without photos (photos = 0) its poses are far less accurate: localize with pnp+photos, "
+                           "without photos (photos = 0) its poses can be far less accurate: localize with pnp+photos, "
                            "or map with --preset cpu")
         sides = [max(c.width, c.height) for c in self.map.reference.cameras.values()]
         if not sides:

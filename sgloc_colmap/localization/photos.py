@@ -224,7 +224,7 @@ class PhotoFeatureCache:
                 if not conf_file.is_file():  # says which conf a folder holds, for whoever cleans the cache
                     atomic_write(conf_file, json.dumps(conf, indent=1, sort_keys=True))
                 write_entry(cached, version, feats.arrays())
-            except OSError as e:  # a read-only map: memory only
+            except OSError as e:  # a read-only map: nothing kept on disk from here on
                 logger.warning(f"photo features cache: cannot write {cached} ({e}); not caching on disk")
                 self.cache_dir = None
         return feats
