@@ -175,7 +175,7 @@ def test_map_directory_and_splatmap(built_map, mapping_project):
     assert 0 <= saved["evaluation"]["heldout_depth_error"] < 0.1
     assert all(row["depth_error"] is not None for row in saved["evaluation"]["per_view"])
     assert saved["configuration"]["iterations"] == 60 and saved["training"]["iterations"] == 60
-    # the whole run (cpu's 50 iterations a view reach --iterations): the rates as given, recorded
+    # the whole run (cpu's 40 iterations a view reach --iterations): the rates as given, recorded
     assert saved["training"]["learning_rates"] == {name: saved["configuration"][name] for name in LEARNING_RATES}
 
     splat_map = SplatMap.load(out)

@@ -221,8 +221,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "iterations": 1000,
         # a map of few views needs fewer (longer) steps; 25 a view leave castle's 10-view maps behind
         # (docs/suite.md, "A schedule sized by the views")
-        "iterations_per_view": 50,
-        "min_iterations": 250,
+        "iterations_per_view": 40,
+        "min_iterations": 200,
         "sh_degree": 1,
         "sh_increase_every_fraction": 0.25,
         # a short schedule leaves the depth far off without a strong depth term (docs/benchmarks.md, Mapping)
