@@ -442,3 +442,40 @@ def test_a_run_sized_by_its_views_trains_that_many_iterations_a_training_view(ma
                                                        // FAST["iterations"])
     trainer.train()
     assert trainer.iteration == 2 * train
+
+
+def test_coarse_iterations_train_at_the_coarse_resolution(mapping_project, tmp_path, monkeypatch):
+    p = _copy_project(mapping_project, tmp_path)
+    folder = write_depth_maps(p)
+    rec = pycolmap.Reconstruction(p["colmap"])
+    conf = make_conf("cpu", **{**FAST, "identity": False}, coarse_until_fraction=0.5, coarse_scale=0.5)
+    views = load_views(rec, p["images"], select_images(rec), None, conf.holdout_every, folder)
+    trainer = Trainer(conf, views, rec, tmp_path / "map", {})
+    for view in trainer.train_views:
+        small = trainer.coarse_views[view.name]
+        assert (small.width, small.height) == (round(view.width / 2), round(view.height / 2))
+        assert small.image.shape == (small.height, small.width, 3) and small.depth.shape == small.image.shape[:2]
+        assert torch.allclose(small.K()[:2], view.K()[:2] / 2)  # COLMAP's pixel convention: centres scale too
+        mean = view.image.double().reshape(small.height, 2, small.width, 2, 3).mean((1, 3))
+        assert (small.image.double() - mean).abs().max() <= 1.0  # area averaging
+    sizes, radii = [], []
+    render = trainer_module.render
+    accumulate = trainer.density.accumulate
+
+    def recording_render(splats, viewmat, K, width, height, *args, **kwargs):
+        sizes.append((width, height))
+        return render(splats, viewmat, K, width, height, *args, **kwargs)
+
+    def recording_accumulate(meta, ids, absgrad=False, pixel_scale=1.0):
+        radii.append((float(meta["radii"].max()), pixel_scale))
+        accumulate(meta, ids, absgrad, pixel_scale)
+
+    psnr_before = trainer.evaluate(trainer.train_views)["psnr"]
+    monkeypatch.setattr(trainer_module, "render", recording_render)
+    monkeypatch.setattr(trainer.density, "accumulate", recording_accumulate)
+    trainer.train()
+    half = trainer.conf.at(0.5)
+    assert len(sizes) == trainer.conf.iterations
+    assert sizes[:half] == [(round(WIDTH / 2), round(HEIGHT / 2))] * half and set(sizes[half:]) == {(WIDTH, HEIGHT)}
+    assert {scale for _, scale in radii[:half]} == {WIDTH / round(WIDTH / 2)} and radii[-1][1] == 1.0
+    assert trainer.evaluate(trainer.train_views)["psnr"] > psnr_before + 3.0

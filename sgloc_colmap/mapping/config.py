@@ -43,6 +43,11 @@ class MappingConf:
                                       "multiplies every learning rate (LEARNING_RATES) by iterations / n: Adam moves "
                                       "a parameter about one learning rate a step, so fewer steps must be longer to "
                                       "go as far; False: the rates as given.")
+    coarse_until_fraction: float = doc_field(0.0, "fraction of the iterations trained at coarse_scale of the "
+                                             "views' resolution (a fraction of the pixels, so cheaper iterations, "
+                                             "while the coarse structure forms); the rest at full resolution. 0: "
+                                             "every iteration at full resolution.")
+    coarse_scale: float = doc_field(0.5, "resolution of those iterations, as a fraction of the views' (0 < s <= 1).")
     seed: int = doc_field(0, "seed of the view order, the initial subset and every random choice of the training.")
     device: str = doc_field("auto", "torch device (auto: CUDA when available, else CPU).")
     num_threads: int | None = doc_field(None, "torch intra-op threads while mapping (None: torch's default).")
@@ -154,6 +159,8 @@ class MappingConf:
             raise InputError(f"iterations_per_view must be >= 0, got {self.iterations_per_view}")
         if self.max_side is not None and self.max_side < 16:
             raise InputError(f"max_side must be >= 16 pixels, got {self.max_side}")
+        if not 0 < self.coarse_scale <= 1:
+            raise InputError(f"coarse_scale must be in (0, 1], got {self.coarse_scale}")
         if not 0 <= self.sh_degree <= 3:
             raise InputError(f"sh_degree must be 0..3, got {self.sh_degree}")
         if self.holdout_every < 2 and self.holdout_every != 0:

@@ -5,6 +5,7 @@ all checks on the inputs happen here, before training.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +66,19 @@ class View:
     def rgb(self) -> Tensor:
         """[H, W, 3] float32 in [0, 1]."""
         return self.image.float() / 255.0
+
+    def downscaled(self, scale: float) -> View:
+        """This view at ``scale`` (0 < scale <= 1) of its resolution, at least 1 x 1: the image area-averaged, the
+        depth map (if any) nearest-sampled, the intrinsics rescaled with them."""
+        width, height = max(1, round(self.width * scale)), max(1, round(self.height * scale))
+        if (width, height) == (self.width, self.height):
+            return self
+        image, camera = resize_image(self.image.numpy(), self.camera, width, height, cv2.INTER_AREA)
+        depth = None
+        if self.depth is not None:
+            depth = torch.from_numpy(resize_image(self.depth.numpy(), None, width, height, cv2.INTER_NEAREST)[0])
+        return dataclasses.replace(self, camera=camera, image=torch.from_numpy(np.ascontiguousarray(image)),
+                                   depth=depth)
 
 
 def select_images(reconstruction: pycolmap.Reconstruction, every: int | None = None,

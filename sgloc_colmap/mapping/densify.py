@@ -37,11 +37,12 @@ class DensityControl:
         self.count = torch.zeros(num, device=device)
         self.max_radii = torch.zeros(num, device=device)
 
-    def accumulate(self, meta: dict, ids: Tensor, absgrad: bool = False) -> None:
+    def accumulate(self, meta: dict, ids: Tensor, absgrad: bool = False, pixel_scale: float = 1.0) -> None:
         """Add one view's screen-space gradients (call after backward, with the rendered ``ids`` [M]; ``absgrad``:
-        the absolute ones, from a render made with ``absgrad=True``)."""
+        the absolute ones, from a render made with ``absgrad=True``). ``pixel_scale``: the view's pixels per pixel
+        of the render, for renders below the view's resolution (radii are compared in the views' pixels)."""
         grads = screen_space_grads(meta, absgrad).norm(dim=-1)[0]
-        radii = meta["radii"][0].float()
+        radii = meta["radii"][0].float() * pixel_scale
         visible = radii > 0
         rows = ids[visible]
         self.grad_sum.index_add_(0, rows, grads[visible])

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pycolmap
 import torch
@@ -25,7 +26,7 @@ from tqdm import tqdm
 from .. import logger
 from ..conf import renamed_fields
 from ..errors import InputError
-from ..io import atomic_output
+from ..io import atomic_output, resize_image
 from ..render import smoothing_filter_3d
 from ..segmentation import Segmenter
 from .config import MappingConf
@@ -94,6 +95,9 @@ class Trainer:
         self.update_filter()
         self.density = DensityControl(len(self.model), self.device)
         self.observed = observed_points(reconstruction, self.train_views) if conf.lambda_depth > 0 else {}
+        # the training views at coarse_scale, for the iterations before coarse_until_fraction
+        self.coarse_views = ({v.name: v.downscaled(conf.coarse_scale) for v in self.train_views}
+                             if conf.at(conf.coarse_until_fraction) > 0 else {})
         self.classifier: IdentityClassifier | None = None
         self.classifier_optimizer: torch.optim.Optimizer | None = None
         self.masks: dict[str, torch.Tensor] | None = None
@@ -171,6 +175,9 @@ class Trainer:
         clock.start()
         gen = self.generator(it)
         view = self.view_at(it)
+        full_width = view.width
+        if it < c.at(c.coarse_until_fraction):
+            view = self.coarse_views[view.name]
         self.model.update_lr(it)
         with_identity = self.classifier is not None
         densifying = c.densifying_at(i)
@@ -206,7 +213,11 @@ class Trainer:
                 total = total + loss.detach()
             clock.lap("dense depth")
         if with_identity:
-            labels = self.masks[view.name].to(self.device, torch.int64)
+            labels = self.masks[view.name]
+            if labels.shape != (view.height, view.width):  # a coarse iteration
+                labels = torch.from_numpy(resize_image(labels.numpy(), None, view.width, view.height,
+                                                       cv2.INTER_NEAREST)[0])
+            labels = labels.to(self.device, torch.int64)
             loss = c.lambda_identity * identity_loss(images["identity"], labels, self.classifier)
             loss.backward()
             total = total + loss.detach()
@@ -228,7 +239,7 @@ class Trainer:
             self.classifier_optimizer.zero_grad(set_to_none=True)
         clock.lap("optimizer")
         if densifying:  # the screen-space gradients (means2d is no parameter: the optimizer left it alone)
-            self.density.accumulate(out["meta"], out["ids"], c.absgrad)
+            self.density.accumulate(out["meta"], out["ids"], c.absgrad, full_width / view.width)
         if c.densifies_after(i):
             stats = self.density.step(self.model, c, prune_large=i > c.every(c.opacity_reset_every_fraction),
                                       generator=gen)
