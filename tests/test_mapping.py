@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +20,7 @@ from sgloc_colmap.mapping.gaussians import GaussianModel, exponential_lr, init_p
 from sgloc_colmap.mapping.identity import IdentityClassifier, identity_loss, knn_kl_loss, predict
 from sgloc_colmap.mapping.instances import assign_instances, class_to_instance, clean_instances, instance_table
 from sgloc_colmap.mapping.losses import _blur_conv, _blur_opencv, photometric_loss, psnr, sparse_depth_loss, ssim
+from sgloc_colmap.mapping.optim import Adam
 from sgloc_colmap.mapping.ply import field_names, params_from_fields, read_ply, write_ply
 from sgloc_colmap.mapping.rendering import render
 
@@ -107,10 +111,51 @@ def test_position_learning_rate_decays_exponentially():
     assert exponential_lr(100, 1e-2, 1e-4, 100) == pytest.approx(1e-4)
     conf = make_conf("gpu", iterations=100)  # the standard 3DGS / Gaussian Grouping learning rates
     model = GaussianModel(random_params(4, degree=1), conf, extent=2.0)
-    lrs = {g["name"]: g["lr"] for g in model.optimizer.param_groups}
-    assert lrs == pytest.approx({"means": 1.6e-4 * 2, "sh0": 2.5e-3, "shN": 2.5e-3 / 20, "opacities": 0.025,
-                                 "scales": 5e-3, "quats": 1e-3, "identity": 2.5e-3})
+    assert model.optimizer.lr == pytest.approx({"means": 1.6e-4 * 2, "sh0": 2.5e-3, "shN": 2.5e-3 / 20,
+                                                "opacities": 0.025, "scales": 5e-3, "quats": 1e-3, "identity": 2.5e-3})
     assert model.update_lr(100) == pytest.approx(1.6e-6 * 2)
+
+
+def test_adam_takes_torch_adams_steps_and_resumes_from_either_state():
+    g = torch.Generator().manual_seed(0)
+    start = {"a": torch.randn(50, 3, generator=g), "b": torch.randn(7, generator=g)}
+    grads = [{k: torch.randn(v.shape, generator=g) for k, v in start.items()} for _ in range(8)]
+
+    def ours(params):
+        return Adam(params, {"a": 0.01, "b": 0.05}, eps=1e-15)
+
+    def torchs(params):
+        return torch.optim.Adam([{"params": [params["a"]], "lr": 0.01}, {"params": [params["b"]], "lr": 0.05}],
+                                eps=1e-15, foreach=False)
+
+    def run(make, initial, first, last, resume=None):
+        params = {k: torch.nn.Parameter(v.clone()) for k, v in initial.items()}
+        opt = make(params)
+        if resume is not None:
+            opt.load_state_dict(resume)
+        for i in range(first, last):
+            for k, p in params.items():
+                p.grad = grads[i][k].clone()
+            lr = 0.01 / (i + 1)  # a schedule, as the positions'
+            if isinstance(opt, Adam):
+                opt.lr["a"] = lr
+            else:
+                opt.param_groups[0]["lr"] = lr
+            opt.step()
+        return {k: p.detach() for k, p in params.items()}, opt
+
+    mine, _ = run(ours, start, 0, 8)
+    reference, _ = run(torchs, start, 0, 8)
+    assert all(torch.equal(mine[k], reference[k]) for k in start)  # the same arithmetic, bit for bit
+    # resumed halfway from our state and from torch's (a checkpoint written with torch's optimizer)
+    half, ours_half = run(ours, start, 0, 4)
+    _, torch_half = run(torchs, start, 0, 4)
+    for state in (ours_half.state_dict(), torch_half.state_dict()):
+        resumed, opt = run(ours, half, 4, 8, resume=state)
+        assert all(torch.equal(resumed[k], reference[k]) for k in start)
+        assert opt.state["a"]["step"] == 8 and opt.state["b"]["step"] == 8
+    with pytest.raises(ValueError, match="not parameters"):
+        Adam({"a": torch.zeros(1)}, {"c": 0.1})
 
 
 # --- density control ----------------------------------------------------------------------------------------
@@ -135,7 +180,7 @@ def test_densify_clones_splits_and_prunes():
     # Adam state exists for every row before densification: the kept rows keep theirs.
     model.params["means"].grad = torch.ones(4, 3)
     model.optimizer.step()
-    before = model.optimizer.state[model.params["means"]]["exp_avg"].clone()
+    before = model.optimizer.state["means"]["exp_avg"].clone()
     old = {k: v.detach().clone() for k, v in model.params.items()}
     density = DensityControl(4)
     _set_grads(density, [1e-3, 1e-3, 1e-5, 1e-3])  # Gaussian 3 is cloned, then its clone and itself pruned
@@ -149,7 +194,7 @@ def test_densify_clones_splits_and_prunes():
     halves = means[3:]
     assert ((halves - old["means"][1]).norm(dim=1) < 2.0).all() and not torch.equal(halves[0], halves[1])
     assert torch.allclose(torch.exp(model.params["scales"][3:]), torch.exp(old["scales"][1]) / 1.6)
-    state = model.optimizer.state[model.params["means"]]
+    state = model.optimizer.state["means"]
     assert torch.equal(state["exp_avg"][:2], before[[0, 2]]) and not state["exp_avg"][2:].any()
     assert all(model.params[k].shape[0] == 5 for k in model.params)
     assert len(density.grad_sum) == 5 and not density.grad_sum.any()  # statistics reset
@@ -207,7 +252,7 @@ def test_opacity_reset_caps_opacities_and_zeroes_moments():
     model.optimizer.step()
     reset_opacities(model)
     assert float(torch.sigmoid(model.params["opacities"].detach()).max()) <= 0.01 + 1e-6
-    assert not model.optimizer.state[model.params["opacities"]]["exp_avg"].any()
+    assert not model.optimizer.state["opacities"]["exp_avg"].any()
 
 
 # --- losses -------------------------------------------------------------------------------------------------
@@ -398,3 +443,15 @@ def test_near_fraction_leaves_out_a_floater_in_front_of_the_camera():
     plain, cut = (render(splats, viewmat, K, 64, 48, 0, near_fraction=f) for f in (0.0, 0.2))
     assert plain["depth"][24, 32] < 2.0 and plain["rgb"][24, 32].mean() < 0.3
     assert abs(float(cut["depth"][24, 32]) - 10.0) < 0.5 and cut["rgb"][24, 32].mean() > 0.6
+
+
+def test_training_steps_leave_torch_dynamo_unimported():
+    """torch's optimizers import torch._dynamo when made; the mapping's own Adam spares every build that."""
+    code = ("import sys, torch; from tests.test_mapping import random_params; "
+            "from sgloc_colmap.mapping import make_conf; from sgloc_colmap.mapping.gaussians import GaussianModel; "
+            "model = GaussianModel(random_params(5, degree=1), make_conf('cpu'), extent=1.0); "
+            "model.params['means'].grad = torch.ones(5, 3); model.optimizer.step(); "
+            "print('torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "False"

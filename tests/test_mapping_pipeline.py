@@ -434,7 +434,7 @@ def test_a_run_sized_by_its_views_trains_that_many_iterations_a_training_view(ma
     assert 5 < 2 * train < FAST["iterations"] and len(trainer.heldout_views) > 0  # held-out views are not counted
     assert trainer.conf == conf.for_views(train) and trainer.conf.iterations == 2 * train
     scale = FAST["iterations"] / (2 * train)  # the shorter run's longer steps, in its optimizer
-    lrs = {group["name"]: group["lr"] for group in trainer.model.optimizer.param_groups}
+    lrs = trainer.model.optimizer.lr
     assert lrs["opacities"] == pytest.approx(conf.opacity_lr * scale)
     assert lrs["sh0"] == pytest.approx(conf.feature_lr * scale)
     assert trainer.model.update_lr(0) == pytest.approx(conf.position_lr_init * scale * trainer.model.extent)

@@ -18,6 +18,7 @@ from torch import Tensor
 
 from ..render.filters import apply_smoothing_filter_3d
 from .config import MappingConf
+from .optim import Adam
 
 SH_C0 = 0.28209479177387814
 PARAM_NAMES = ("means", "sh0", "shN", "opacities", "scales", "quats", "identity")
@@ -123,7 +124,8 @@ def exponential_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -
 
 
 class GaussianModel:
-    """Trainable Gaussians: parameters, one Adam with a group per parameter, and the position-LR schedule.
+    """Trainable Gaussians: parameters, one Adam (:class:`.optim.Adam`) with a learning rate per parameter, and the
+    position-LR schedule.
 
     Densification replaces parameters through :meth:`replace`, which keeps Adam's moments aligned with the rows.
     """
@@ -136,10 +138,7 @@ class GaussianModel:
         # every change of the rows); None: no filter
         self.filter_3d: Tensor | None = None
         lrs = self.base_lrs()
-        self.optimizer = torch.optim.Adam(
-            [{"params": [self.params[name]], "lr": lrs[name], "name": name} for name in PARAM_NAMES], eps=1e-15,
-            fused=True,  # one kernel per parameter instead of a dozen
-        )
+        self.optimizer = Adam(self.params, {name: lrs[name] for name in PARAM_NAMES}, eps=1e-15)
 
     def base_lrs(self) -> dict[str, float]:
         c = self.conf
@@ -153,9 +152,7 @@ class GaussianModel:
         """Set the position learning rate of ``step``; returns it."""
         c = self.conf
         lr = exponential_lr(step, c.position_lr_init * self.extent, c.position_lr_final * self.extent, c.iterations)
-        for group in self.optimizer.param_groups:
-            if group["name"] == "means":
-                group["lr"] = lr
+        self.optimizer.lr["means"] = lr
         return lr
 
     def splats(self, with_identity: bool = True, ids: Tensor | None = None) -> Splats:
@@ -176,11 +173,9 @@ class GaussianModel:
             append: new rows per parameter name (all names), appended after the kept rows with zero moments.
             reset: new values for whole parameters (same shape), whose moments are zeroed (opacity reset).
         """
-        for group in self.optimizer.param_groups:
-            name = group["name"]
-            old = group["params"][0]
-            state = self.optimizer.state.pop(old, None)
-            value = old.detach()
+        for name in PARAM_NAMES:
+            state = self.optimizer.state.get(name)
+            value = self.params[name].detach()
             if reset is not None and name in reset:
                 value = reset[name].to(value)
                 if state is not None:
@@ -197,11 +192,7 @@ class GaussianModel:
                     zeros = torch.zeros_like(extra)
                     state["exp_avg"] = torch.cat([state["exp_avg"], zeros])
                     state["exp_avg_sq"] = torch.cat([state["exp_avg_sq"], zeros])
-            new = torch.nn.Parameter(value.contiguous())
-            group["params"][0] = new
-            if state is not None:
-                self.optimizer.state[new] = state
-            self.params[name] = new
+            self.params[name] = torch.nn.Parameter(value.contiguous())
 
     def state_dict(self) -> dict:
         return {"params": {k: v.detach().clone() for k, v in self.params.items()},

@@ -37,6 +37,7 @@ from .identity import IdentityClassifier, identity_loss, knn_kl_loss
 from .instances import assign_instances, class_to_instance, clean_instances, instance_table
 from .losses import dense_depth_errors, depth_errors, photometric_loss, psnr, sparse_depth_loss, ssim
 from .masks import build_instance_masks, load_masks, save_masks
+from .optim import Adam
 from .rendering import frustum_cull, render
 
 CHECKPOINT = "checkpoints/last.pt"
@@ -99,7 +100,7 @@ class Trainer:
         self.coarse_views = ({v.name: v.downscaled(conf.coarse_scale) for v in self.train_views}
                              if conf.at(conf.coarse_until_fraction) > 0 else {})
         self.classifier: IdentityClassifier | None = None
-        self.classifier_optimizer: torch.optim.Optimizer | None = None
+        self.classifier_optimizer: Adam | None = None
         self.masks: dict[str, torch.Tensor] | None = None
         self.iteration = 0  # completed iterations
         self.elapsed = 0.0  # training seconds, over every run of this map (resumed ones included)
@@ -233,10 +234,10 @@ class Trainer:
         torch.autograd.backward([rendered[k] for k in used], [images[k].grad for k in used])
         clock.lap("render backward")
         self.model.optimizer.step()
-        self.model.optimizer.zero_grad(set_to_none=True)
+        self.model.optimizer.zero_grad()
         if with_identity:
             self.classifier_optimizer.step()
-            self.classifier_optimizer.zero_grad(set_to_none=True)
+            self.classifier_optimizer.zero_grad()
         clock.lap("optimizer")
         if densifying:  # the screen-space gradients (means2d is no parameter: the optimizer left it alone)
             self.density.accumulate(out["meta"], out["ids"], c.absgrad, full_width / view.width)
@@ -295,7 +296,8 @@ class Trainer:
         with torch.random.fork_rng():
             torch.manual_seed(c.seed)
             self.classifier = IdentityClassifier(c.identity_dim, num_classes).to(self.device)
-        self.classifier_optimizer = torch.optim.Adam(self.classifier.parameters(), lr=c.classifier_lr)
+        weights = dict(self.classifier.named_parameters())
+        self.classifier_optimizer = Adam(weights, dict.fromkeys(weights, c.classifier_lr))
 
     # --- evaluation and results -----------------------------------------------------------------------------
     def evaluate(self, views: list[View] | None = None) -> dict[str, Any]:
