@@ -2,6 +2,8 @@
 
     python -m benchmarks.cost [--frames 20 40 80] [--queries 10] [--iterations N] [--source-features PRESET]
         [--num-neighbors K] [--hloc [PATH]] [--plot PNG] [--work-dir DIR]
+    python -m benchmarks.cost --strecha [castle herzjesu] [--repeats 3] [--source-features PRESET] [--hloc [PATH]]
+        [--work-dir DIR]
 
 RedKitchen's SfM pseudo ground truth (../shared/datasets/7scenes_redkitchen/sfm_pgt, every 5th frame): for each N
 of ``--frames``, a map from N of its frames evenly spaced over frames 0-395 (80 at most), and the same ``--queries``
@@ -19,6 +21,11 @@ number of references), and with ``--plot`` draws both. Everything is cached unde
 are stored when it runs (``WORK/N/seconds.json``) and shown from there, marked ``(cached)``, when a rerun finds its
 output, as are sgloc's query rows read back from the logs of a complete results file named by the preset's
 resolved conf (hloc's queries run anew).
+With ``--strecha``: the map build of the suite's query-odd split of each Strecha scene (the even images,
+re-triangulated with known poses once and cached) against real hloc's SIFT reference of the same images, ``--repeats``
+times in turn, each build in a fresh process (as a user's ``sgloc map`` and hloc's pipeline run: nothing loaded or
+compiled by the build before) and from scratch; prints every pair, the medians and their ratio (the cost target: at
+most 20x).
 Timings mean something only on an otherwise idle machine, as ratios within one run.
 """
 
@@ -26,6 +33,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -121,6 +132,54 @@ def measure(frames: int, args: argparse.Namespace) -> dict[str, Any]:
     return row
 
 
+STRECHA = ("castle", "herzjesu")
+# one build each, in a fresh interpreter; the last line of stdout is the JSON of its seconds
+SGLOC_BUILD = ("import json, sys; from sgloc_colmap import build_map; "
+               "result = build_map.main(sys.argv[1], sys.argv[2], sys.argv[3], preset='cpu', overwrite=True); "
+               "print(json.dumps(result['seconds']))")
+HLOC_BUILD = ("import json, sys; from pathlib import Path; from recipes import hloc_reference; "
+              "hloc_reference.import_hloc(sys.argv[5]); "
+              "reference = hloc_reference.build_reference(Path(sys.argv[1]), Path(sys.argv[2]), "
+              "json.loads(sys.argv[3]), Path(sys.argv[4])); print(json.dumps(reference.build_seconds))")
+
+
+def fresh_process(code: str, *argv: str) -> Any:
+    """Run ``code`` in a new interpreter from the repository root; the JSON of its last stdout line."""
+    done = subprocess.run([sys.executable, "-c", code, *argv], cwd=localize.ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"a timed build failed:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def strecha_builds(scene: str, args: argparse.Namespace) -> dict[str, Any]:
+    """``args.repeats`` sgloc builds of the scene's query-odd mapping images, each followed by hloc's reference."""
+    split = suite.scene_splits(scene)[0]
+    work = (args.work_dir / "strecha" / scene).resolve()
+    project = colmap_project.split_project(split.model, split.images, work / "split", split.queries,
+                                           args.source_features, num_neighbors=args.num_neighbors,
+                                           mapping_names=split.mapping)
+    row: dict[str, Any] = {"scene": scene, "images": len(split.mapping), "sgloc": [], "hloc": []}
+    for _ in range(args.repeats):
+        shutil.rmtree(work / "map", ignore_errors=True)
+        stages = fresh_process(SGLOC_BUILD, str(project.mapping_model), str(split.images), str(work / "map"))
+        row["sgloc"].append(sum(stages.values()))
+        shutil.rmtree(work / "hloc", ignore_errors=True)
+        row["hloc"].append(fresh_process(HLOC_BUILD, str(project.mapping_model), str(split.images),
+                                         json.dumps(split.mapping), str(work / "hloc"), str(args.hloc)))
+    return row
+
+
+def print_strecha(rows: list[dict[str, Any]]) -> None:
+    print("\nMap build against hloc SIFT's reference, each build in a fresh process, in turn (`cpu` preset):\n")
+    print("| split (mapping images) | sgloc build s | hloc reference s | sgloc / hloc |\n|---|---|---|---|")
+    for r in rows:
+        pairs = [f"{s:.1f} / {h:.2f} ({s / h:.0f}x)" for s, h in zip(r["sgloc"], r["hloc"])]
+        sgloc, hloc = statistics.median(r["sgloc"]), statistics.median(r["hloc"])
+        print(f"| {r['scene']} ({r['images']}) | {', '.join(f'{s:.1f}' for s in r['sgloc'])}; median {sgloc:.1f} | "
+              f"{', '.join(f'{h:.2f}' for h in r['hloc'])}; median {hloc:.2f} | {sgloc / hloc:.1f}x of medians "
+              f"({'; '.join(pairs)}) |")
+
+
 def print_tables(rows: list[dict[str, Any]]) -> None:
     has_hloc = any("hloc reference" in r["build"] for r in rows)
     print("\nMap build, seconds per stage (RedKitchen, `cpu` preset):\n")
@@ -179,8 +238,12 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", nargs="+", type=int, default=[20, 40, 80],
-                        help="mapping images per map (at most 80: the pseudo ground truth's frames in 0-395)")
+    parser.add_argument("--frames", nargs="+", type=int,
+                        help="mapping images per map (at most 80: the pseudo ground truth's frames in 0-395; "
+                             "default 20 40 80, none with --strecha)")
+    parser.add_argument("--strecha", nargs="*", choices=STRECHA,
+                        help="time the Strecha splits' builds against hloc's reference instead (no scene: both)")
+    parser.add_argument("--repeats", type=int, default=3, help="builds of each Strecha split (--strecha)")
     parser.add_argument("--queries", type=int, default=10, help="query frames (of 400-495)")
     parser.add_argument("--iterations", type=int, help="mapping iterations (default: the cpu preset's)")
     parser.add_argument("--source-features", default="sift", help="feature preset of the known-pose triangulation")
@@ -190,11 +253,17 @@ def main() -> None:
     parser.add_argument("--plot", type=Path, help="draw both tables into this PNG")
     parser.add_argument("--work-dir", type=Path, default=localize.ROOT / "outputs" / "bench_cost")
     args = parser.parse_args()
-    if not REDKITCHEN.is_dir():
-        raise SystemExit(f"{REDKITCHEN} not found")
+    if args.strecha is not None:
+        args.hloc = args.hloc or hloc_reference.SHARED_HLOC  # the point of the comparison
     if args.hloc is not None and hloc_reference.import_hloc(args.hloc) is None:
         raise SystemExit(f"--hloc: no hloc package in {args.hloc} and none installed")
-    rows = [measure(n, args) for n in sorted(args.frames)]
+    if args.strecha is not None:
+        print_strecha([strecha_builds(scene, args) for scene in args.strecha or STRECHA])
+        if not args.frames:
+            return
+    if not REDKITCHEN.is_dir():
+        raise SystemExit(f"{REDKITCHEN} not found")
+    rows = [measure(n, args) for n in sorted(args.frames or [20, 40, 80])]
     print_tables(rows)
     if args.plot:
         plot(rows, args.plot)

@@ -56,3 +56,17 @@ def test_plot_writes_a_png(tmp_path: Path):
     path = tmp_path / "plots" / "cost.png"
     cost.plot(rows(), path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_strecha_table_gives_each_pair_and_the_ratio_of_the_medians(capsys: pytest.CaptureFixture):
+    cost.print_strecha([{"scene": "herzjesu", "images": 4, "sgloc": [25.0, 31.0, 24.0], "hloc": [1.0, 1.25, 2.0]}])
+    out = capsys.readouterr().out
+    assert ("| herzjesu (4) | 25.0, 31.0, 24.0; median 25.0 | 1.00, 1.25, 2.00; median 1.25 | 20.0x of medians "
+            "(25.0 / 1.00 (25x); 31.0 / 1.25 (25x); 24.0 / 2.00 (12x)) |") in out
+
+
+def test_a_timed_build_runs_in_a_fresh_process_and_reports_its_failure():
+    assert cost.fresh_process("import sys, json; print('log line'); print(json.dumps({'argv': sys.argv[1:]}))",
+                              "a", "b") == {"argv": ["a", "b"]}
+    with pytest.raises(SystemExit, match="a timed build failed"):
+        cost.fresh_process("raise ValueError('bad')")

@@ -23,6 +23,19 @@ def test_every_command_has_help(argv, capsys):
     assert "usage: sgloc" in capsys.readouterr().out
 
 
+def test_a_command_imports_its_own_module_alone():
+    code = ("import sys; from sgloc_colmap.cli import build_parser; "
+            "args = build_parser(sys.argv[1:]).parse_args(sys.argv[1:]); "
+            "print(args.run.__module__, sorted(m for m in ('sgloc_colmap.build_map', 'sgloc_colmap.viewer', "
+            "'sgloc_colmap.localize_sfm', 'data_tools.seven_scenes', 'torch') if m in sys.modules))")
+    run = lambda *argv: subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True,  # noqa: E731
+                                       check=True).stdout.split()
+    assert run("evaluate", "--gt", "g", "--results", "r") == ["sgloc_colmap.evaluate", "[]"]
+    assert run("convert", "7scenes", "scene", "out")[0] == "data_tools.seven_scenes"
+    with pytest.raises(SystemExit):  # a wrong command still gets argparse's message and the list of commands
+        main(["mpa"])
+
+
 def test_bad_input_is_one_line(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "sgloc_colmap.cli", "evaluate", "--gt", str(tmp_path),
