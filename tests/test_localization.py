@@ -217,7 +217,7 @@ def test_warm_up_loads_every_kernel_a_query_renders_with(room_map):
                          text=True, check=True, env={**os.environ, "PYTHONPATH": str(root)})
     before, warm, after = json.loads(out.stdout.strip().splitlines()[-1])
     assert not any(before.values())  # nothing loaded by opening the map
-    assert warm["_project"] and warm["_forward_image"]
+    assert warm["_project"] and warm["_forward"]
     assert after == warm
 
 

@@ -74,9 +74,9 @@ def test_forward_parity(n, width, height, channels, cameras):
 
 @pytest.mark.parametrize("mode", ["classic", "antialiased"])
 def test_render_without_gradients_is_the_training_forward(mode):
-    # the no-gradient kernel (vectorised over 4x4 pixel blocks) against the one whose per-pixel cache the backward
-    # pass reads: image sides that are not multiples of the block or the tile, two cameras, 19 channels; float64,
-    # since the two also project differently (numba in float64 / autograd in the inputs' dtype)
+    # a render without gradients against the same kernel filling the cache the backward pass reads: image sides
+    # that are not multiples of the block or the tile, two cameras, 19 channels; float64, since the two also
+    # project differently (numba in float64 / autograd in the inputs' dtype)
     scene = random_scene(1500, 97, 71, channels=19, n_cameras=2, seed=5, dtype=torch.float64)
     (c_image, a_image, _), _ = _render(scene, "cpu", rasterize_mode=mode)
     (c_train, a_train, _), _ = _render(scene, "cpu", requires_grad=True, rasterize_mode=mode)
@@ -270,14 +270,15 @@ def test_gradient_parity(n, width, height, channels, cameras, kwargs):
     assert cpu["viewmats"].abs().sum() > 0  # the camera gradient is really there
 
 
-def test_gradient_parity_without_the_forward_cache(monkeypatch):
-    """Pixels with more contributors than the forward pass caches replay its decisions in the backward pass."""
-    from sgloc_colmap.render import backend_cpu
-
-    scene = random_scene(600, 40, 30, channels=5, seed=10)
+def test_gradient_parity_where_pixels_stop_compositing():
+    """Opaque layers, many per pixel: the forward stops where the transmittance would fall to 1e-4, clamps alpha at
+    0.99, and the backward pass replays exactly those decisions from its cache."""
+    scene = random_scene(1500, 40, 30, channels=5, overlap=120.0, seed=10)
+    scene.opacities = 0.95 + 0.05 * scene.opacities  # alpha reaches its clamp near the centres
     ref = _grads(scene, "torch")
-    monkeypatch.setattr(backend_cpu, "HIT_CAP", 3)
     cpu = _grads(scene, "cpu")
+    (_, alphas, _), _ = _render(scene, "cpu")
+    assert (1.0 - alphas).min() < 1e-3  # some pixels stopped
     for name in PARAMS + ("means2d",):
         assert _rel_err(cpu[name], ref[name]) < 1e-3, name
 

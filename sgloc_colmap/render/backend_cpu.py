@@ -9,24 +9,22 @@ Gaussian (:func:`project_gaussians`). The 2D part:
 2. Tiles are handed to the threads one at a time, longest list first (dynamic list scheduling: balanced, also
    when other processes compete for the cores). In the backward pass each thread accumulates into a private
    gradient buffer, summed at the end (no atomics; the summation order, hence the last bits, may vary).
-3. ``_forward``: per tile, the Gaussians are gathered into contiguous buffers; per 4x4 pixel block, a shortlist
-   keeps those whose ``alpha >= 1/255`` ellipse reaches the block; per pixel, a branch-free pass selects the
-   candidates (a mispredicted branch costs more than the arithmetic), which are composited front to back with
-   early termination. Each pixel stores its final transmittance and, for up to ``HIT_CAP`` contributors, their
-   tile indices and ``exp(-sigma)``.
-   A render that no backward pass will follow (no input needs a gradient: the localizer's renders) runs
-   ``_forward_image`` instead: per 4x4 block, each shortlisted Gaussian is evaluated at the block's 16 pixels at
-   once, a branch-free loop over the pixels that the compiler turns into SIMD (the per-pixel selection cannot be
-   vectorised), with ``exp`` as a polynomial (:func:`_exp_neg`; libm's ``exp`` is a call that blocks it). The same
-   compositing decisions; the colours differ from ``_forward``'s by less than 1e-9.
-4. ``_backward``: walks each pixel's contributors back to front (from that cache, or by redoing the selection
-   where it overflowed), undoing the transmittance (``T_i = T_{i+1} / (1 - alpha_i)``) and accumulating
-   gradients of means2d, conics, opacities and colours.
+3. ``_forward``: per tile, the Gaussians are gathered into contiguous buffers and binned into the tile's 4x4
+   pixel blocks (each block's shortlist: those whose ``alpha >= 1/255`` ellipse's box meets the block, depth order
+   kept). Per block, ``exp(-sigma)`` of every shortlisted Gaussian at the 16 pixels is computed first, a
+   branch-free loop that the compiler turns into SIMD and pipelines (``exp`` as a polynomial, :func:`_exp_neg`:
+   libm's ``exp`` is a call that blocks it); then the pixels are composited front to back with early termination.
+   When a backward pass will follow, it also caches, per block, the entries that reach one of its pixels and
+   their ``exp(-sigma)`` at each of them (0 where they do not contribute).
+4. ``_backward``: walks each block's cached entries back to front, again over the 16 pixels at once, undoing the
+   transmittance (``T_i = T_{i+1} / (1 - alpha_i)``) and accumulating gradients of means2d, conics, opacities and
+   colours. A pixel an entry does not reach has alpha 0 there, which leaves every sum unchanged.
 
-Arithmetic is float64 inside the kernels. ``fastmath`` is deliberately off in the two compositing kernels: the
-backward pass must take exactly the forward's skip/stop decisions (``alpha < 1/255``, ``T <= 1e-4``), which
-value-changing optimisations could compile differently in the two kernels. The kernels are compiled on first use
-and cached on disk (``cache=True``), so later processes load them in well under a second.
+Arithmetic is float64 inside the kernels. The forward takes every compositing decision (``alpha < 1/255``,
+``T <= 1e-4``) and ``fastmath`` is off there, so that the decisions follow the stated arithmetic on every machine;
+the backward only reads them from the cache, so it may reassociate, which lets its sums over a block's pixels
+vectorise. The kernels are compiled on first use and cached on disk (``cache=True``), so later processes load them
+in well under a second.
 """
 
 from __future__ import annotations
@@ -51,15 +49,16 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
 
 N_FIXED = 8  # gradient slots before the colour channels: d_xy (2), d_conic (3), d_opacity, |d_xy| (2)
-# Skip the exp() when sigma > log(255 * opacity) + margin: alpha is then surely < 1/255; the margin keeps the
-# exact alpha test, shared with the reference, the one that decides.
+# Beyond sigma = log(255 * opacity) + margin alpha is surely < 1/255: a Gaussian's box (hence the block shortlists)
+# ends there. The margin keeps the exact alpha test, shared with the reference, the one that decides.
 SIGMA_MARGIN = 1e-3
 BLOCK = 4  # tiles are walked in BLOCK x BLOCK pixel blocks, each with its own shortlist of the tile's Gaussians
-# The forward pass caches, per pixel, the tile index (uint16, so only in tiles of at most HIT_MAX_TILE entries)
-# and exp(-sigma) (float32) of up to HIT_CAP contributors: 384 bytes a pixel, which spares the backward pass the
-# selection and the exp(). Pixels with more contributors redo the selection instead.
-HIT_CAP = 64
-HIT_MAX_TILE = 65535
+
+
+@njit(cache=True)
+def blocks_per_tile(tile_size: int) -> int:
+    """BLOCK x BLOCK pixel blocks in a tile (edge tiles have fewer)."""
+    return ((tile_size + BLOCK - 1) // BLOCK) ** 2
 
 
 @njit(cache=True)
@@ -94,7 +93,7 @@ def _tile_bounds(t, n_tiles, tile_width, tile_size, width, height):
     return t // n_tiles, x_start, y_start, min(x_start + tile_size, width), min(y_start + tile_size, height)
 
 
-# Rows of the per-tile structure-of-arrays buffer filled by ``_gather``; block shortlists copy the first six.
+# Rows of the per-tile structure-of-arrays buffer filled by ``_gather``.
 X, Y, A, B, C, THR, OPACITY = range(7)
 
 
@@ -133,117 +132,41 @@ def _gather(t, xy, conic, opac, color, offsets, flat_ids):
 
 
 @njit(cache=True, inline="always")
-def _block_list(g, box, x0, x1, y0, y1, blist, blk):
-    """Shortlist the tile entries whose box meets pixel centres [x0, x1] x [y0, y1] (depth order kept).
-
-    Writes their tile indices to ``blist`` and their rows X..THR to ``blk`` [6, n]; returns how many.
-    Branch-free compaction: the test is unpredictable and a mispredict costs more than a store.
-    """
-    m = 0
-    for j in range(box.shape[0]):
-        blist[m] = j
-        for r in range(OPACITY):
-            blk[r, m] = g[r, j]
-        m += (box[j, 1] >= x0) & (box[j, 0] <= x1) & (box[j, 3] >= y0) & (box[j, 2] <= y1)
-    return m
+def _block_span(lo, hi, start, stop):
+    """The blocks (indices from the tile's ``start``) whose pixel centres in [start, stop) meet [lo, hi], as
+    [first, last + 1). A partial block at the image's edge counts as whole: an entry too many is harmless (the
+    exact reach test decides). np.floor / np.ceil stay floats, so infinite bounds clamp before the int cast."""
+    n = (stop - start + BLOCK - 1) // BLOCK
+    first = max(min(np.ceil((lo - start - (BLOCK - 0.5)) / BLOCK), n), 0.0)
+    last = max(min(np.floor((hi - start - 0.5) / BLOCK) + 1.0, n), 0.0)
+    return int(first), int(last)
 
 
 @njit(cache=True, inline="always")
-def _select(blk, m, fx, fy, sel, sig):
-    """Indices (into the block list) and sigmas of the Gaussians that may reach pixel centre (fx, fy)."""
-    k = 0
-    for i in range(m):
-        dx = blk[X, i] - fx
-        dy = blk[Y, i] - fy
-        sigma = 0.5 * (blk[A, i] * dx * dx + blk[C, i] * dy * dy) + blk[B, i] * dx * dy
-        sel[k] = i
-        sig[k] = sigma
-        k += (sigma >= 0.0) & (sigma <= blk[THR, i])
-    return k
-
-
-@njit(cache=True, inline="always")
-def _contributors(g, blist, n_sel, sel, sig, hits, gauss):
-    """The compositing decisions for one pixel: tile indices and exp(-sigma) of its contributors, front to back.
-
-    Skips alpha < 1/255 and stops before the transmittance would reach <= 1e-4. The forward pass and the
-    backward pass' fallback both call this, so they cannot disagree.
-    """
-    trans = 1.0
-    count = 0
-    for ii in range(n_sel):
-        j = blist[sel[ii]]
-        e = math.exp(-sig[ii])
-        alpha = min(ALPHA_MAX, g[OPACITY, j] * e)
-        if alpha < ALPHA_MIN:
-            continue
-        next_trans = trans * (1.0 - alpha)
-        if next_trans <= T_MIN:
-            break
-        trans = next_trans
-        hits[count] = j
-        gauss[count] = e
-        count += 1
-    return count
-
-
-@njit(cache=True, inline="always")
-def _dot(u, v):
-    """u . v with four partial sums: a single running sum is a latency-bound chain (no fastmath here)."""
-    s0 = s1 = s2 = s3 = 0.0
-    n4 = u.shape[0] - u.shape[0] % 4
-    for c in range(0, n4, 4):
-        s0 += u[c] * v[c]
-        s1 += u[c + 1] * v[c + 1]
-        s2 += u[c + 2] * v[c + 2]
-        s3 += u[c + 3] * v[c + 3]
-    for c in range(n4, u.shape[0]):
-        s0 += u[c] * v[c]
-    return (s0 + s1) + (s2 + s3)
-
-
-@njit(parallel=True, cache=True)
-def _forward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, height, tile_size, tile_width, n_tiles,
-             out_color, out_trans, out_count, out_hits, out_gauss):
-    d = color.shape[1]
-    cap = out_hits.shape[3]
-    for q in prange(tile_order.shape[0]):
-        acc = np.empty(d)
-        t = tile_order[q]
-        cam, x_start, y_start, x_stop, y_stop = _tile_bounds(t, n_tiles, tile_width, tile_size, width, height)
-        g, box, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
-        n = box.shape[0]
-        cacheable = n <= HIT_MAX_TILE
-        blist, blk = np.empty(n, np.int64), np.empty((OPACITY, n))
-        sel, sig, hits, gs = np.empty(n, np.int64), np.empty(n), np.empty(n, np.int64), np.empty(n)
-        for by in range(y_start, y_stop, BLOCK):
-            for bx in range(x_start, x_stop, BLOCK):
-                bx_stop = min(bx + BLOCK, x_stop)
-                by_stop = min(by + BLOCK, y_stop)
-                m = _block_list(g, box, bx + 0.5, bx_stop - 0.5, by + 0.5, by_stop - 0.5, blist, blk)
-                for py in range(by, by_stop):
-                    for px in range(bx, bx_stop):
-                        n_sel = _select(blk, m, px + 0.5, py + 0.5, sel, sig)
-                        count = _contributors(g, blist, n_sel, sel, sig, hits, gs)
-                        trans = 1.0
-                        acc[:] = 0.0
-                        for k in range(count):
-                            j = hits[k]
-                            alpha = min(ALPHA_MAX, g[OPACITY, j] * gs[k])
-                            w = alpha * trans
-                            for c in range(d):
-                                acc[c] += w * col[j, c]
-                            trans *= 1.0 - alpha
-                        for c in range(d):
-                            out_color[cam, py, px, c] = acc[c]
-                        out_trans[cam, py, px] = trans
-                        if cacheable and count <= cap:
-                            out_count[cam, py, px] = count
-                            for k in range(count):
-                                out_hits[cam, py, px, k] = hits[k]
-                                out_gauss[cam, py, px, k] = gs[k]
-                        else:
-                            out_count[cam, py, px] = -1
+def _block_lists(box, x_start, y_start, x_stop, y_stop, tile_size):
+    """Each block's shortlist: the tile entries whose box meets its pixel centres, in depth order (CSR over the
+    blocks, row-major with ``(tile_size + BLOCK - 1) // BLOCK`` blocks a row: ``starts``, ``entries``)."""
+    per_row = (tile_size + BLOCK - 1) // BLOCK
+    n = box.shape[0]
+    spans = np.empty((n, 4), np.int64)
+    starts = np.zeros(per_row * per_row + 1, np.int64)
+    for j in range(n):
+        x0, x1 = _block_span(box[j, 0], box[j, 1], x_start, x_stop)
+        y0, y1 = _block_span(box[j, 2], box[j, 3], y_start, y_stop)
+        spans[j, 0], spans[j, 1], spans[j, 2], spans[j, 3] = x0, x1, y0, y1
+        for r in range(y0, y1):
+            for k in range(x0, x1):
+                starts[r * per_row + k + 1] += 1
+    for b in range(per_row * per_row):
+        starts[b + 1] += starts[b]
+    cursor = starts[:-1].copy()
+    entries = np.empty(starts[-1], np.int64)
+    for j in range(n):
+        for r in range(spans[j, 2], spans[j, 3]):
+            for k in range(spans[j, 0], spans[j, 1]):
+                entries[cursor[r * per_row + k]] = j
+                cursor[r * per_row + k] += 1
+    return starts, entries
 
 
 @njit(cache=True, inline="always")
@@ -259,53 +182,94 @@ def _exp_neg(sigma):
     return p * p
 
 
+@njit(cache=True, inline="always")
+def _block_centres(bx, by, fx, fy):
+    """Pixel centres of the BLOCK x BLOCK block at (bx, by), row-major; pixels beyond the image's edge included."""
+    for p in range(BLOCK * BLOCK):
+        fx[p] = bx + p % BLOCK + 0.5
+        fy[p] = by + p // BLOCK + 0.5
+
+
 @njit(parallel=True, cache=True)
-def _forward_image(xy, conic, color, opac, offsets, flat_ids, tile_order, width, height, tile_size, tile_width,
-                   n_tiles, out_color, out_trans):
-    """``_forward`` without the per-pixel cache, for renders without a backward pass (see the module docstring)."""
+def _forward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, height, tile_size, tile_width, n_tiles,
+             out_color, out_trans, out_live, out_entry, out_gauss):
+    """Composite every tile. With a non-empty cache (``out_live`` [C*T*blocks_per_tile] int32, ``out_entry``
+    [n_isects*blocks_per_tile] int32, ``out_gauss`` [n_isects*blocks_per_tile, BLOCK*BLOCK] float32), also store,
+    per block, how many of its shortlist entries contribute to a pixel, their tile indices (front to back) and
+    their ``exp(-sigma)`` at each of the block's pixels (0 where they do not contribute): what ``_backward`` reads.
+    """
     d = color.shape[1]
     npx = BLOCK * BLOCK
+    store = out_live.shape[0] > 0
+    bpt = blocks_per_tile(tile_size)
     for q in prange(tile_order.shape[0]):
         t = tile_order[q]
         cam, x_start, y_start, x_stop, y_stop = _tile_bounds(t, n_tiles, tile_width, tile_size, width, height)
         g, box, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
         n = box.shape[0]
-        blist, blk = np.empty(n, np.int64), np.empty((OPACITY, n))
-        # per pixel of the block: centre, transmittance, 1 while compositing (0 once stopped), weight, colour
-        fx, fy, trans, alive, w = np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx)
+        starts, entries = _block_lists(box, x_start, y_start, x_stop, y_stop, tile_size)
+        per_row = (tile_size + BLOCK - 1) // BLOCK
+        # per pixel of the block: centre, transmittance, 1 while compositing (0 once stopped), weight, exp(-sigma)
+        fx, fy, trans, alive, w, ev = (np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx),
+                                       np.empty(npx))
         acc = np.empty((d, npx))
+        gauss = np.empty((n, npx))
+        cursor = offsets[t] * bpt
+        block = t * bpt
         for by in range(y_start, y_stop, BLOCK):
             for bx in range(x_start, x_stop, BLOCK):
                 bx_stop = min(bx + BLOCK, x_stop)
                 by_stop = min(by + BLOCK, y_stop)
-                m = _block_list(g, box, bx + 0.5, bx_stop - 0.5, by + 0.5, by_stop - 0.5, blist, blk)
-                for p in range(npx):  # pixels beyond the image's edge are computed and not written
-                    fx[p] = bx + p % BLOCK + 0.5
-                    fy[p] = by + p // BLOCK + 0.5
-                    trans[p] = 1.0
-                    alive[p] = 1.0
+                b0 = ((by - y_start) // BLOCK) * per_row + (bx - x_start) // BLOCK
+                blist = entries[starts[b0]:starts[b0 + 1]]
+                m = blist.shape[0]
+                _block_centres(bx, by, fx, fy)
+                trans[:] = 1.0
+                alive[:] = 1.0
                 acc[:, :] = 0.0
+                first = cursor
+                # exp(-sigma) of every shortlisted Gaussian at every pixel of the block (0 beyond its reach): no
+                # dependency from one Gaussian to the next, so this pipelines; the compositing below is cheap
                 for i in range(m):
-                    mx, my, a, b, c, thr = blk[X, i], blk[Y, i], blk[A, i], blk[B, i], blk[C, i], blk[THR, i]
                     j = blist[i]
-                    o = g[OPACITY, j]
+                    mx, my, a, b, c, thr = g[X, j], g[Y, j], g[A, j], g[B, j], g[C, j], g[THR, j]
                     for p in range(npx):
                         dx = mx - fx[p]
                         dy = my - fy[p]
                         sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
-                        alpha = min(ALPHA_MAX, o * _exp_neg(min(max(sigma, 0.0), 6.0)))
-                        ok = (sigma >= 0.0) & (sigma <= thr) & (alpha >= ALPHA_MIN) & (alive[p] > 0.0)
+                        e = _exp_neg(min(max(sigma, 0.0), 6.0))
+                        gauss[i, p] = e if (sigma >= 0.0) & (sigma <= thr) else 0.0
+                for i in range(m):
+                    j = blist[i]
+                    o = g[OPACITY, j]
+                    for p in range(npx):
+                        alpha = min(ALPHA_MAX, o * gauss[i, p])
+                        ok = (alpha >= ALPHA_MIN) & (alive[p] > 0.0)
                         tp = trans[p]
                         next_trans = tp * (1.0 - alpha)
                         stop = ok & (next_trans <= T_MIN)
                         alive[p] = 0.0 if stop else alive[p]
                         ok = ok & ~stop
                         w[p] = alpha * tp if ok else 0.0
+                        ev[p] = gauss[i, p] if ok else 0.0
                         trans[p] = next_trans if ok else tp
                     for ch in range(d):
                         value = col[j, ch]
                         for p in range(npx):
                             acc[ch, p] += w[p] * value
+                    if store:  # an entry that reaches none of the block's pixels gets no place in the cache
+                        hits = 0
+                        for p in range(npx):
+                            hits += ev[p] > 0.0
+                        if hits:
+                            out_entry[cursor] = j
+                            row = out_gauss[cursor]
+                            for p in range(npx):
+                                row[p] = ev[p]
+                            cursor += 1
+                if store:
+                    out_live[block] = cursor - first
+                block += 1
                 for py in range(by, by_stop):
                     for px in range(bx, bx_stop):
                         p = (py - by) * BLOCK + (px - bx)
@@ -314,74 +278,98 @@ def _forward_image(xy, conic, color, opac, offsets, flat_ids, tile_order, width,
                         out_trans[cam, py, px] = trans[p]
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, fastmath={"reassoc", "contract", "arcp"})
 def _backward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, height, tile_size, tile_width, n_tiles,
-              out_trans, out_count, out_hits, out_gauss, v_color, v_alpha, grads):
+              out_trans, out_live, out_entry, out_gauss, v_color, v_alpha, absgrad, grads):
     d = color.shape[1]
+    npx = BLOCK * BLOCK
+    bpt = blocks_per_tile(tile_size)
     for q in prange(tile_order.shape[0]):
         buf = grads[numba.get_thread_id()]  # private to this thread: no atomics needed
-        vc = np.empty(d)
         t = tile_order[q]
         cam, x_start, y_start, x_stop, y_stop = _tile_bounds(t, n_tiles, tile_width, tile_size, width, height)
-        g, box, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
-        n = box.shape[0]
-        blist, blk = np.empty(n, np.int64), np.empty((OPACITY, n))
-        sel, sig, hits, gs = np.empty(n, np.int64), np.empty(n), np.empty(n, np.int64), np.empty(n)
+        g, _, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
+        n = g.shape[1]
         local = np.zeros((n, N_FIXED + d))
+        # per pixel of the block: centre, transmittance, dL/d(alpha_pix) T_N, behind (the sum over the Gaussians
+        # behind the current one of w_j * (c_j . dL/dC)), alpha, 1 / (1 - alpha), weight, c . dL/dC, dL/d(sigma)
+        fx, fy, trans, v_a_final, behind = np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx)
+        al, inv, w, c_dot, v_sig = np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx)
+        vc = np.empty((d, npx))
+        cursor = offsets[t] * bpt
+        block = t * bpt
         for by in range(y_start, y_stop, BLOCK):
             for bx in range(x_start, x_stop, BLOCK):
+                first = cursor
+                live = out_live[block]
+                cursor += live
+                block += 1
+                if live == 0:
+                    continue
                 bx_stop = min(bx + BLOCK, x_stop)
                 by_stop = min(by + BLOCK, y_stop)
-                m = -1  # the block list is built only if a pixel has to redo its selection
-                for py in range(by, by_stop):
-                    for px in range(bx, bx_stop):
-                        fx = px + 0.5
-                        fy = py + 0.5
-                        count = out_count[cam, py, px]
-                        if count < 0:  # more contributors than the forward pass cached: redo the selection
-                            if m < 0:
-                                m = _block_list(g, box, bx + 0.5, bx_stop - 0.5, by + 0.5, by_stop - 0.5, blist, blk)
-                            count = _contributors(g, blist, _select(blk, m, fx, fy, sel, sig), sel, sig, hits, gs)
-                        else:
-                            for k in range(count):
-                                hits[k] = out_hits[cam, py, px, k]
-                                gs[k] = out_gauss[cam, py, px, k]
-                        if count == 0:
-                            continue
-                        for c in range(d):
-                            vc[c] = v_color[cam, py, px, c]
-                        trans_final = out_trans[cam, py, px]
-                        trans = trans_final
-                        v_a_final = v_alpha[cam, py, px] * trans_final
-                        behind = 0.0  # sum over the Gaussians behind the current one of w_j * (c_j . dL/dC)
-                        for k in range(count - 1, -1, -1):
-                            j = hits[k]
-                            dx = g[X, j] - fx
-                            dy = g[Y, j] - fy
-                            gauss = gs[k]
-                            raw = g[OPACITY, j] * gauss
-                            alpha = min(ALPHA_MAX, raw)
-                            inv_one_minus = 1.0 / (1.0 - alpha)
-                            trans *= inv_one_minus
-                            w = alpha * trans
-                            c_dot = _dot(col[j], vc)
-                            for c in range(d):
-                                local[j, N_FIXED + c] += w * vc[c]
-                            # dC/d(alpha) = T c - behind / (1 - alpha); d(alpha_pix)/d(alpha) = T_N / (1 - alpha)
-                            v_alpha_j = trans * c_dot + (v_a_final - behind) * inv_one_minus
-                            behind += w * c_dot
-                            if raw <= ALPHA_MAX:  # the clamp kills the gradient, as in the reference
-                                v_sigma = -alpha * v_alpha_j
-                                gx = v_sigma * (g[A, j] * dx + g[B, j] * dy)
-                                gy = v_sigma * (g[B, j] * dx + g[C, j] * dy)
-                                local[j, 0] += gx
-                                local[j, 1] += gy
-                                local[j, 2] += 0.5 * v_sigma * dx * dx
-                                local[j, 3] += v_sigma * dx * dy
-                                local[j, 4] += 0.5 * v_sigma * dy * dy
-                                local[j, 5] += gauss * v_alpha_j
-                                local[j, 6] += abs(gx)
-                                local[j, 7] += abs(gy)
+                _block_centres(bx, by, fx, fy)
+                for p in range(npx):  # pixels beyond the image's edge get no gradient
+                    px, py = bx + p % BLOCK, by + p // BLOCK
+                    inside = (px < bx_stop) & (py < by_stop)
+                    trans_final = out_trans[cam, py, px] if inside else 1.0
+                    trans[p] = trans_final
+                    v_a_final[p] = v_alpha[cam, py, px] * trans_final if inside else 0.0
+                    behind[p] = 0.0
+                    for ch in range(d):
+                        vc[ch, p] = v_color[cam, py, px, ch] if inside else 0.0
+                for k in range(first + live - 1, first - 1, -1):
+                    j = out_entry[k]
+                    o = g[OPACITY, j]
+                    ev = out_gauss[k]
+                    for p in range(npx):  # a pixel it does not reach has exp(-sigma) 0, so alpha 0: nothing changes
+                        alpha = min(ALPHA_MAX, o * np.float64(ev[p]))
+                        inv_one_minus = 1.0 / (1.0 - alpha)
+                        tp = trans[p] * inv_one_minus
+                        trans[p] = tp
+                        al[p], inv[p], w[p], c_dot[p] = alpha, inv_one_minus, alpha * tp, 0.0
+                    for ch in range(d):
+                        value = col[j, ch]
+                        s = 0.0
+                        for p in range(npx):
+                            c_dot[p] += value * vc[ch, p]
+                            s += w[p] * vc[ch, p]
+                        local[j, N_FIXED + ch] += s
+                    mx, my, a, b, c = g[X, j], g[Y, j], g[A, j], g[B, j], g[C, j]
+                    # sums over the pixels of v_sigma * (dx, dy, dx^2 / 2, dx dy, dy^2 / 2) and dL/d(opacity); the
+                    # gradient of the mean is the conic times the first two, so each pixel needs no more
+                    s_dx = s_dy = s_xx = s_xy = s_yy = s_o = 0.0
+                    for p in range(npx):
+                        # dC/d(alpha) = T c - behind / (1 - alpha); d(alpha_pix)/d(alpha) = T_N / (1 - alpha)
+                        v_alpha_j = trans[p] * c_dot[p] + (v_a_final[p] - behind[p]) * inv[p]
+                        behind[p] += w[p] * c_dot[p]
+                        e = np.float64(ev[p])
+                        unclamped = o * e <= ALPHA_MAX  # the clamp kills the gradient, as in the reference
+                        v_sigma = -al[p] * v_alpha_j if unclamped else 0.0
+                        v_sig[p] = v_sigma
+                        dx = mx - fx[p]
+                        dy = my - fy[p]
+                        s_dx += v_sigma * dx
+                        s_dy += v_sigma * dy
+                        s_xx += v_sigma * dx * dx
+                        s_xy += v_sigma * dx * dy
+                        s_yy += v_sigma * dy * dy
+                        s_o += e * v_alpha_j if unclamped else 0.0
+                    local[j, 0] += a * s_dx + b * s_dy
+                    local[j, 1] += b * s_dx + c * s_dy
+                    local[j, 2] += 0.5 * s_xx
+                    local[j, 3] += s_xy
+                    local[j, 4] += 0.5 * s_yy
+                    local[j, 5] += s_o
+                    if absgrad:  # AbsGS: the per-pixel gradients' absolute values, summed
+                        s_ax = s_ay = 0.0
+                        for p in range(npx):
+                            dx = mx - fx[p]
+                            dy = my - fy[p]
+                            s_ax += abs(v_sig[p] * (a * dx + b * dy))
+                            s_ay += abs(v_sig[p] * (b * dx + c * dy))
+                        local[j, 6] += s_ax
+                        local[j, 7] += s_ay
         s = offsets[t]
         for j in range(n):
             gid = flat_ids[s + j]
@@ -489,18 +477,18 @@ class _Rasterize2D(torch.autograd.Function):
         arrays = _as_numpy(means2d, conics, colors, opacities)
         out_color = np.zeros((c, height, width, d), arrays[2].dtype)
         out_trans = np.ones((c, height, width))
-        if not any(ctx.needs_input_grad[:4]):  # no backward pass will come
-            with numba.parallel_chunksize(1):
-                _forward_image(*arrays, *tiles, out_color, out_trans)
-        else:
-            out_count = np.zeros((c, height, width), np.int32)
-            out_hits = np.empty((c, height, width, HIT_CAP), np.uint16)
-            out_gauss = np.empty((c, height, width, HIT_CAP), np.float32)
-            with numba.parallel_chunksize(1):
-                _forward(*arrays, *tiles, out_color, out_trans, out_count, out_hits, out_gauss)
+        # without a backward pass to follow (no input needs a gradient), nothing is cached
+        store = any(ctx.needs_input_grad[:4])
+        blocks = blocks_per_tile(tiles.tile_size)
+        entries = tiles.offsets[-1] * blocks if store else 0
+        cache = (np.empty(len(tiles.offsets) * blocks if store else 0, np.int32), np.empty(entries, np.int32),
+                 np.empty((entries, BLOCK * BLOCK), np.float32))
+        with numba.parallel_chunksize(1):
+            _forward(*arrays, *tiles, out_color, out_trans, *cache)
+        if store:
             ctx.save_for_backward(means2d, conics, colors, opacities)
             ctx.tiles, ctx.absgrad = tiles, absgrad
-            ctx.pixels = (out_trans, out_count, out_hits, out_gauss)
+            ctx.pixels = (out_trans, *cache)
         alphas = torch.from_numpy(1.0 - out_trans).to(colors.dtype)[..., None]
         return torch.from_numpy(out_color), alphas
 
@@ -517,7 +505,7 @@ class _Rasterize2D(torch.autograd.Function):
         grads = np.zeros((numba.get_num_threads(), c * n, N_FIXED + d), arrays[2].dtype)
         with numba.parallel_chunksize(1):
             _backward(*arrays, *ctx.tiles, *ctx.pixels, v_color.detach().contiguous().numpy(),
-                      v_alpha.detach()[..., 0].contiguous().numpy(), grads)
+                      v_alpha.detach()[..., 0].contiguous().numpy(), ctx.absgrad is not None, grads)
         g = torch.from_numpy(grads.sum(0))
         if ctx.absgrad is not None:
             ctx.absgrad += g[:, 6:8].reshape(c, n, 2)
