@@ -449,6 +449,43 @@ def test_tile_size_and_radius_clip(tile_size, radius_clip):
     assert radii.numel() and (radii > radius_clip).all()
 
 
+def test_gradient_parity_with_tiles_of_partial_blocks():
+    # 10-pixel tiles: each tile's last block row and column is 2 pixels wide, as at every image edge
+    scene = random_scene(400, 45, 31, channels=4, seed=21)
+    ref = _grads(scene, "torch", tile_size=10)
+    cpu = _grads(scene, "cpu", tile_size=10)
+    for name in PARAMS + ("means2d",):
+        assert _rel_err(cpu[name], ref[name]) < 1e-3, name
+
+
+def test_block_shortlists_hold_every_box_that_meets_the_block():
+    """Against a brute-force test of each box on each block's pixel centres: the same entries in depth order on
+    whole blocks, at least those on blocks cut by the image's edge; unbounded and empty boxes included."""
+    gen = torch.Generator().manual_seed(3)
+    lo = torch.rand(300, 2, generator=gen, dtype=torch.float64) * 30 - 5
+    box = torch.stack([lo[:, 0], lo[:, 0] + torch.rand(300, generator=gen, dtype=torch.float64) * 8,
+                       lo[:, 1], lo[:, 1] + torch.rand(300, generator=gen, dtype=torch.float64) * 8], 1)
+    inf = float("inf")
+    box[0] = torch.tensor([-inf, inf, -inf, inf])  # a degenerate conic: everywhere
+    box[1] = torch.tensor([inf, -inf, inf, -inf])  # never visible
+    box = box.numpy()
+    x_start, y_start, x_stop, y_stop = 16, 0, 30, 16  # a tile cut at x = 30 by the image's edge
+    starts, entries = backend_cpu._block_lists(box, x_start, y_start, x_stop, y_stop, 16)
+    block = backend_cpu.BLOCK
+    for by in range(y_start, y_stop, block):
+        for bx in range(x_start, x_stop, block):
+            b = (by - y_start) // block * 4 + (bx - x_start) // block
+            listed = list(entries[starts[b]:starts[b + 1]])
+            x1, y1 = min(bx + block, x_stop) - 0.5, min(by + block, y_stop) - 0.5
+            exact = [j for j in range(len(box)) if box[j, 1] >= bx + 0.5 and box[j, 0] <= x1
+                     and box[j, 3] >= by + 0.5 and box[j, 2] <= y1]
+            assert listed == sorted(listed) and 0 in listed and 1 not in listed
+            if bx + block <= x_stop:
+                assert listed == exact
+            else:
+                assert set(exact) <= set(listed)
+
+
 def test_float32_stays_float32():
     scene = random_scene(100, 16, 16, seed=18)
     (colors, alphas, meta), _ = _render(scene, "cpu")

@@ -253,20 +253,21 @@ def _forward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, heigh
                         w[p] = alpha * tp if ok else 0.0
                         ev[p] = gauss[i, p] if ok else 0.0
                         trans[p] = next_trans if ok else tp
+                    hits = 0
+                    for p in range(npx):
+                        hits += ev[p] > 0.0
+                    if hits == 0:  # reaches none of the block's pixels: no colour, no place in the cache
+                        continue
                     for ch in range(d):
                         value = col[j, ch]
                         for p in range(npx):
                             acc[ch, p] += w[p] * value
-                    if store:  # an entry that reaches none of the block's pixels gets no place in the cache
-                        hits = 0
+                    if store:
+                        out_entry[cursor] = j
+                        row = out_gauss[cursor]
                         for p in range(npx):
-                            hits += ev[p] > 0.0
-                        if hits:
-                            out_entry[cursor] = j
-                            row = out_gauss[cursor]
-                            for p in range(npx):
-                                row[p] = ev[p]
-                            cursor += 1
+                            row[p] = ev[p]
+                        cursor += 1
                 if store:
                     out_live[block] = cursor - first
                 block += 1
