@@ -56,9 +56,15 @@ BLOCK = 4  # tiles are walked in BLOCK x BLOCK pixel blocks, each with its own s
 
 
 @njit(cache=True)
+def blocks_per_row(tile_size: int) -> int:
+    """BLOCK x BLOCK pixel blocks in a row of a tile (edge tiles have fewer)."""
+    return (tile_size + BLOCK - 1) // BLOCK
+
+
+@njit(cache=True)
 def blocks_per_tile(tile_size: int) -> int:
     """BLOCK x BLOCK pixel blocks in a tile (edge tiles have fewer)."""
-    return ((tile_size + BLOCK - 1) // BLOCK) ** 2
+    return blocks_per_row(tile_size) ** 2
 
 
 @njit(cache=True)
@@ -145,8 +151,8 @@ def _block_span(lo, hi, start, stop):
 @njit(cache=True, inline="always")
 def _block_lists(box, x_start, y_start, x_stop, y_stop, tile_size):
     """Each block's shortlist: the tile entries whose box meets its pixel centres, in depth order (CSR over the
-    blocks, row-major with ``(tile_size + BLOCK - 1) // BLOCK`` blocks a row: ``starts``, ``entries``)."""
-    per_row = (tile_size + BLOCK - 1) // BLOCK
+    blocks, row-major with ``blocks_per_row(tile_size)`` blocks a row: ``starts``, ``entries``)."""
+    per_row = blocks_per_row(tile_size)
     n = box.shape[0]
     spans = np.empty((n, 4), np.int64)
     starts = np.zeros(per_row * per_row + 1, np.int64)
@@ -208,7 +214,7 @@ def _forward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, heigh
         g, box, col = _gather(t, xy, conic, opac, color, offsets, flat_ids)
         n = box.shape[0]
         starts, entries = _block_lists(box, x_start, y_start, x_stop, y_stop, tile_size)
-        per_row = (tile_size + BLOCK - 1) // BLOCK
+        per_row = blocks_per_row(tile_size)
         # per pixel of the block: centre, transmittance, 1 while compositing (0 once stopped), weight, exp(-sigma)
         fx, fy, trans, alive, w, ev = (np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx), np.empty(npx),
                                        np.empty(npx))
