@@ -3,7 +3,7 @@
     python -m benchmarks.cost [--frames 20 40 80] [--queries 10] [--iterations N] [--source-features PRESET]
         [--num-neighbors K] [--hloc [PATH]] [--plot PNG] [--work-dir DIR]
     python -m benchmarks.cost --strecha [castle herzjesu] [--repeats 3] [--source-features PRESET] [--hloc [PATH]]
-        [--work-dir DIR]
+        [--set FIELD=VALUE ...] [--work-dir DIR]
 
 RedKitchen's SfM pseudo ground truth (../shared/datasets/7scenes_redkitchen/sfm_pgt, every 5th frame): for each N
 of ``--frames``, a map from N of its frames evenly spaced over frames 0-395 (80 at most), and the same ``--queries``
@@ -25,7 +25,8 @@ With ``--strecha``: the map build of the suite's query-odd split of each Strecha
 re-triangulated with known poses once and cached) against real hloc's SIFT reference of the same images, ``--repeats``
 times in turn, each build in a fresh process (as a user's ``sgloc map`` and hloc's pipeline run: nothing loaded or
 compiled by the build before) and from scratch; prints every pair, the medians and their ratio (the cost target: at
-most 20x).
+most 20x). ``--set`` overrides a ``MappingConf`` field of those builds (each is made anew, so nothing cached is
+reused under another conf).
 Timings mean something only on an otherwise idle machine, as ratios within one run.
 """
 
@@ -46,8 +47,11 @@ import numpy as np
 from benchmarks import localize, suite
 from recipes import colmap_project, hloc_reference, steps
 from sgloc_colmap import build_map, logger
+from sgloc_colmap.conf import parse_assignments
+from sgloc_colmap.errors import InputError
 from sgloc_colmap.io import load_reconstruction, read_logs
 from sgloc_colmap.localization import make_conf
+from sgloc_colmap.mapping import make_conf as make_mapping_conf
 
 REDKITCHEN = localize.DATASETS_DIR / "7scenes_redkitchen"
 MODES = ("pnp", "pnp+photos")
@@ -135,8 +139,8 @@ def measure(frames: int, args: argparse.Namespace) -> dict[str, Any]:
 STRECHA = ("castle", "herzjesu")
 # one build each, in a fresh interpreter; the last line of stdout is the JSON of its seconds
 SGLOC_BUILD = ("import json, sys; from sgloc_colmap import build_map; "
-               "result = build_map.main(sys.argv[1], sys.argv[2], sys.argv[3], preset='cpu', overwrite=True); "
-               "print(json.dumps(result['seconds']))")
+               "result = build_map.main(sys.argv[1], sys.argv[2], sys.argv[3], preset='cpu', overwrite=True, "
+               "**json.loads(sys.argv[4])); print(json.dumps(result['seconds']))")
 HLOC_BUILD = ("import json, sys; from pathlib import Path; from recipes import hloc_reference; "
               "hloc_reference.import_hloc(sys.argv[5]); "
               "reference = hloc_reference.build_reference(Path(sys.argv[1]), Path(sys.argv[2]), "
@@ -161,7 +165,8 @@ def strecha_builds(scene: str, args: argparse.Namespace) -> dict[str, Any]:
     row: dict[str, Any] = {"scene": scene, "images": len(split.mapping), "sgloc": [], "hloc": []}
     for _ in range(args.repeats):
         shutil.rmtree(work / "map", ignore_errors=True)
-        stages = fresh_process(SGLOC_BUILD, str(project.mapping_model), str(split.images), str(work / "map"))
+        stages = fresh_process(SGLOC_BUILD, str(project.mapping_model), str(split.images), str(work / "map"),
+                               json.dumps(parse_assignments(args.assignments)))
         row["sgloc"].append(sum(stages.values()))
         shutil.rmtree(work / "hloc", ignore_errors=True)
         row["hloc"].append(fresh_process(HLOC_BUILD, str(project.mapping_model), str(split.images),
@@ -169,8 +174,10 @@ def strecha_builds(scene: str, args: argparse.Namespace) -> dict[str, Any]:
     return row
 
 
-def print_strecha(rows: list[dict[str, Any]]) -> None:
-    print("\nMap build against hloc SIFT's reference, each build in a fresh process, in turn (`cpu` preset):\n")
+def print_strecha(rows: list[dict[str, Any]], assignments: list[str]) -> None:
+    setting = "".join(f", --set {a}" for a in assignments)
+    print("\nMap build against hloc SIFT's reference, each build in a fresh process, in turn "
+          f"(`cpu` preset{setting}):\n")
     print("| split (mapping images) | sgloc build s | hloc reference s | sgloc / hloc |\n|---|---|---|---|")
     for r in rows:
         pairs = [f"{s:.1f} / {h:.2f} ({s / h:.0f}x)" for s, h in zip(r["sgloc"], r["hloc"])]
@@ -251,14 +258,23 @@ def main() -> None:
     parser.add_argument("--hloc", nargs="?", type=Path, const=hloc_reference.SHARED_HLOC, default=None,
                         help="also real hloc (an installed one, or the checkout at this path)")
     parser.add_argument("--plot", type=Path, help="draw both tables into this PNG")
+    parser.add_argument("--set", dest="assignments", action="append", metavar="FIELD=VALUE", default=[],
+                        help="override one MappingConf field of the --strecha builds (repeatable)")
     parser.add_argument("--work-dir", type=Path, default=localize.ROOT / "outputs" / "bench_cost")
     args = parser.parse_args()
+    if args.assignments:
+        if args.strecha is None or args.frames:
+            raise SystemExit("--set: only with --strecha and no --frames (the scaling maps are cached by size alone)")
+        try:  # a typo fails before any build
+            make_mapping_conf("cpu", **parse_assignments(args.assignments))
+        except InputError as error:
+            raise SystemExit(f"--set: {error}") from None
     if args.strecha is not None:
         args.hloc = args.hloc or hloc_reference.SHARED_HLOC  # the point of the comparison
     if args.hloc is not None and hloc_reference.import_hloc(args.hloc) is None:
         raise SystemExit(f"--hloc: no hloc package in {args.hloc} and none installed")
     if args.strecha is not None:
-        print_strecha([strecha_builds(scene, args) for scene in args.strecha or STRECHA])
+        print_strecha([strecha_builds(scene, args) for scene in args.strecha or STRECHA], args.assignments)
         if not args.frames:
             return
     if not REDKITCHEN.is_dir():

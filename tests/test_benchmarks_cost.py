@@ -59,8 +59,10 @@ def test_plot_writes_a_png(tmp_path: Path):
 
 
 def test_strecha_table_gives_each_pair_and_the_ratio_of_the_medians(capsys: pytest.CaptureFixture):
-    cost.print_strecha([{"scene": "herzjesu", "images": 4, "sgloc": [25.0, 31.0, 24.0], "hloc": [1.0, 1.25, 2.0]}])
+    cost.print_strecha([{"scene": "herzjesu", "images": 4, "sgloc": [25.0, 31.0, 24.0], "hloc": [1.0, 1.25, 2.0]}],
+                       ["iterations_per_view=64"])
     out = capsys.readouterr().out
+    assert "in turn (`cpu` preset, --set iterations_per_view=64):" in out
     assert ("| herzjesu (4) | 25.0, 31.0, 24.0; median 25.0 | 1.00, 1.25, 2.00; median 1.25 | 20.0x of medians "
             "(25.0 / 1.00 (25x); 31.0 / 1.25 (25x); 24.0 / 2.00 (12x)) |") in out
 
@@ -70,3 +72,11 @@ def test_a_timed_build_runs_in_a_fresh_process_and_reports_its_failure():
                               "a", "b") == {"argv": ["a", "b"]}
     with pytest.raises(SystemExit, match="a timed build failed"):
         cost.fresh_process("raise ValueError('bad')")
+
+
+def test_a_timed_build_takes_the_mapping_overrides(mapping_project: dict, tmp_path: Path):
+    # an unknown field reaches the mapping's own check, which fails before any training
+    with pytest.raises(SystemExit, match="unknown mapping option.*nosuch"):
+        cost.fresh_process(cost.SGLOC_BUILD, str(mapping_project["colmap"]), str(mapping_project["images"]),
+                           str(tmp_path / "map"), '{"nosuch": 1}')
+    assert not (tmp_path / "map" / "splats.ply").exists()
