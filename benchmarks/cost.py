@@ -166,7 +166,7 @@ def strecha_builds(scene: str, args: argparse.Namespace) -> dict[str, Any]:
     for _ in range(args.repeats):
         shutil.rmtree(work / "map", ignore_errors=True)
         stages = fresh_process(SGLOC_BUILD, str(project.mapping_model), str(split.images), str(work / "map"),
-                               json.dumps(parse_assignments(args.assignments)))
+                               json.dumps(args.overrides))
         row["sgloc"].append(sum(stages.values()))
         shutil.rmtree(work / "hloc", ignore_errors=True)
         row["hloc"].append(fresh_process(HLOC_BUILD, str(project.mapping_model), str(split.images),
@@ -262,13 +262,13 @@ def main() -> None:
                         help="override one MappingConf field of the --strecha builds (repeatable)")
     parser.add_argument("--work-dir", type=Path, default=localize.ROOT / "outputs" / "bench_cost")
     args = parser.parse_args()
-    if args.assignments:
-        if args.strecha is None or args.frames:
-            raise SystemExit("--set: only with --strecha and no --frames (the scaling maps are cached by size alone)")
-        try:  # a typo fails before any build
-            make_mapping_conf("cpu", **parse_assignments(args.assignments))
-        except InputError as error:
-            raise SystemExit(f"--set: {error}") from None
+    if args.assignments and (args.strecha is None or args.frames):
+        raise SystemExit("--set: only with --strecha and no --frames (the scaling maps are cached by size alone)")
+    try:  # a typo fails before any build
+        args.overrides = parse_assignments(args.assignments)
+        make_mapping_conf("cpu", **args.overrides)
+    except InputError as error:
+        raise SystemExit(str(error)) from None
     if args.strecha is not None:
         args.hloc = args.hloc or hloc_reference.SHARED_HLOC  # the point of the comparison
     if args.hloc is not None and hloc_reference.import_hloc(args.hloc) is None:

@@ -474,7 +474,7 @@ def test_block_shortlists_hold_every_box_that_meets_the_block():
     block = backend_cpu.BLOCK
     for by in range(y_start, y_stop, block):
         for bx in range(x_start, x_stop, block):
-            b = (by - y_start) // block * 4 + (bx - x_start) // block
+            b = (by - y_start) // block * backend_cpu.blocks_per_row(16) + (bx - x_start) // block
             listed = list(entries[starts[b]:starts[b + 1]])
             x1, y1 = min(bx + block, x_stop) - 0.5, min(by + block, y_stop) - 0.5
             exact = [j for j in range(len(box)) if box[j, 1] >= bx + 0.5 and box[j, 0] <= x1
