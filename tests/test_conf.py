@@ -34,7 +34,7 @@ def test_every_stage_takes_a_preset_a_dict_or_an_instance():
 def test_the_full_resolution_mapping_preset_is_the_cpu_schedule_at_768_px():
     cpu, full = mapping_conf("cpu"), mapping_conf("cpu-full")
     changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(full, f.name)}
-    assert changed == {"max_side", "densify_grad_threshold", "lambda_depth", "iterations_per_view", "min_iterations"}
+    assert changed == {"max_side", "lambda_depth", "iterations_per_view", "min_iterations"}
     assert (full.max_side, full.densify_grad_threshold, full.lambda_depth) == (768, 1e-4, 2.0)
     assert full.for_views(4) is full  # 1000 iterations whatever the views
 
@@ -42,20 +42,21 @@ def test_the_full_resolution_mapping_preset_is_the_cpu_schedule_at_768_px():
 def test_the_cpu_presets_size_their_runs_by_the_views_and_lengthen_the_steps_of_a_shorter_run():
     cpu, fast = mapping_conf("cpu"), mapping_conf("cpu-fast")
     changed = {f.name for f in dataclasses.fields(cpu) if getattr(cpu, f.name) != getattr(fast, f.name)}
-    assert changed == {"iterations_per_view", "min_iterations"}
+    assert changed == {"iterations_per_view", "min_iterations", "densify_grad_threshold"}
     assert (cpu.iterations_per_view, cpu.min_iterations, fast.iterations_per_view, fast.min_iterations) == (
-        40, 200, 10, 125)
+        40, 160, 10, 125)
+    assert (cpu.densify_grad_threshold, fast.densify_grad_threshold) == (1e-4, 2e-4)
 
     def schedule(conf, when):
         return [i for i in range(1, conf.iterations + 1) if when(conf, i)]
 
     whole = cpu.for_views(25)
-    assert dataclasses.replace(whole, iterations_per_view=40, min_iterations=200) == cpu  # the rates as given
+    assert dataclasses.replace(whole, iterations_per_view=40, min_iterations=160) == cpu  # the rates as given
     assert schedule(whole, type(cpu).densifies_after) == [100, 200, 300, 400, 500]  # not at 600, the phase's end
     assert schedule(whole, type(cpu).resets_opacity_after) == [300]
     # views -> (iterations, densifications), each preset's clamp of its iterations a view to [min, cpu's 1000]
     expected = [
-        (cpu, {4: (200, [20, 40, 60, 80, 100]), 10: (400, [40, 80, 120, 160, 200]), 20: (800, [80, 160, 240, 320, 400]),
+        (cpu, {4: (160, [16, 32, 48, 64, 80]), 10: (400, [40, 80, 120, 160, 200]), 20: (800, [80, 160, 240, 320, 400]),
                43: (1000, None)}),
         (fast, {4: (125, [13, 26, 39, 52, 65]), 12: (125, [13, 26, 39, 52, 65]), 50: (500, [50, 100, 150, 200, 250]),
                 43: (430, [43, 86, 129, 172, 215]), 100: (1000, None), 300: (1000, None)})]
@@ -69,7 +70,7 @@ def test_the_cpu_presets_size_their_runs_by_the_views_and_lengthen_the_steps_of_
             for name in LEARNING_RATES:  # as many times longer steps as the run is shorter
                 assert getattr(run, name) == pytest.approx(getattr(preset, name) * 1000 / iterations), name
     kept = mapping_conf("cpu", scale_lr_to_run=False).for_views(4)
-    assert kept.iterations == 200 and all(getattr(kept, name) == getattr(cpu, name) for name in LEARNING_RATES)
+    assert kept.iterations == 160 and all(getattr(kept, name) == getattr(cpu, name) for name in LEARNING_RATES)
     assert mapping_conf("cpu-fast", iterations=300).for_views(50).iterations == 300  # --iterations: the most
     for field in ({"iterations_per_view": -1}, {"min_iterations": 0}):
         with pytest.raises(InputError, match=next(iter(field))):

@@ -229,7 +229,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         # a map of few views needs fewer (longer) steps; 25 a view leave castle's 10-view maps behind
         # (docs/suite.md, "A schedule sized by the views")
         "iterations_per_view": 40,
-        "min_iterations": 200,
+        "min_iterations": 160,
+        # half the dataclass's threshold: more Gaussians, a higher held-out PSNR and better `pnp` poses on the suite
+        # (docs/suite.md, "The densification threshold at 1e-4")
+        "densify_grad_threshold": 1e-4,
         "sh_degree": 1,
         "sh_increase_every_fraction": 0.25,
         # a short schedule leaves the depth far off without a strong depth term (docs/benchmarks.md, Mapping)
@@ -248,15 +251,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every_iterations": 250,
     },
 }
-# The `cpu` schedule at up to 768 px (the Strecha and 7-Scenes photos' own size): at that size the default
-# densification threshold leaves too few Gaussians, hence a lower one, and a stronger depth term
+# The `cpu` schedule at up to 768 px (the Strecha and 7-Scenes photos' own size) with a stronger depth term
 # (docs/benchmarks.md, Mapping), measured at 1000 iterations whatever the views.
-PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "densify_grad_threshold": 1e-4, "lambda_depth": 2.0,
-                       "iterations_per_view": 0, "min_iterations": 1}
+PRESETS["cpu-full"] = {**PRESETS["cpu"], "max_side": 768, "lambda_depth": 2.0, "iterations_per_view": 0,
+                       "min_iterations": 1}
 # The `cpu` schedule in 10 iterations a view (at least 125, at most cpu's 1000), densified as many times, for the
 # photo finish (pnp+photos). The finish re-estimates the pose from the mapping photos, and its poses hold on such a
 # map; poses from the map alone (pnp) do not on every scene (docs/suite.md, "A map for the photo finish").
-PRESETS["cpu-fast"] = {**PRESETS["cpu"], "iterations_per_view": 10, "min_iterations": 125}
+# Its figures are at the dataclass's densification threshold.
+PRESETS["cpu-fast"] = {**PRESETS["cpu"], "iterations_per_view": 10, "min_iterations": 125,
+                       "densify_grad_threshold": 2e-4}
 # Presets whose maps serve the photo finish only: a localizer without photos warns on them.
 PHOTO_FINISH_PRESETS = ("cpu-fast",)
 
