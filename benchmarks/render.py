@@ -4,7 +4,8 @@ Scene (``sgloc_colmap.render.synthetic.random_scene``): N Gaussians spread over 
 log-normal anisotropic scales calibrated so that a pixel sees ``--overlap`` Gaussians with alpha >= 1/255 on
 average (default 30: tens, as in trained 3DGS scenes), opacities sigmoid(N(0, 1.5)), D random feature channels.
 The loss for forward+backward is a random linear function of the rendered colours and alphas, with gradients
-for every input including ``viewmats``. Times are the best of ``--repeats`` runs (each measurement stops early
+for every input including ``viewmats`` (with ``--fixed-cameras`` every input but ``viewmats``: a mapping's training
+render). Times are the best of ``--repeats`` runs (each measurement stops early
 after ``--budget`` seconds); peak memory is the rise of the process' peak RSS during one forward+backward.
 The numba JIT time is measured separately, in fresh subprocesses (cold and warm on-disk cache).
 
@@ -12,6 +13,7 @@ The numba JIT time is measured separately, in fresh subprocesses (cold and warm 
     python -m benchmarks.render --quick          # 10k and 50k at 320x240, D=19
     python -m benchmarks.render --n 50000 --res 320x240 --channels 19 --backends cpu
     python -m benchmarks.render --quick --threads 1 --clock cpu   # core-seconds: robust on a loaded machine
+    python -m benchmarks.render --quick --fixed-cameras           # no gradient to the cameras, as in training
 """
 
 from __future__ import annotations
@@ -56,8 +58,10 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def _step(scene: Scene, backend: str, backward: bool, weights: Optional[tuple] = None) -> None:
-    params = {k: v.detach().requires_grad_(backward) for k, v in scene.params().items()}
+def _step(scene: Scene, backend: str, backward: bool, weights: Optional[tuple] = None,
+          fixed_cameras: bool = False) -> None:
+    params = {k: v.detach().requires_grad_(backward and not (fixed_cameras and k == "viewmats"))
+              for k, v in scene.params().items()}
     colors, alphas, _ = rasterize(params["means"], params["quats"], params["scales"], params["opacities"],
                                   params["colors"], params["viewmats"], scene.Ks, scene.width, scene.height,
                                   backend=backend)
@@ -100,15 +104,16 @@ def _peak_mb(fn: Callable[[], None], device: torch.device) -> Optional[float]:
     return (_rss_kb("VmHWM") - before) / 1024.0
 
 
-def measure(scene: Scene, backend: str, repeats: int, budget: float, clock: str = "wall") -> dict[str, Optional[float]]:
+def measure(scene: Scene, backend: str, repeats: int, budget: float, clock: str = "wall",
+            fixed_cameras: bool = False) -> dict[str, Optional[float]]:
     """Forward and forward+backward seconds, and forward+backward peak memory (MB), of one backend."""
     gen = torch.Generator().manual_seed(0)
     shape = (scene.viewmats.shape[0], scene.height, scene.width)
     weights = (torch.randn(*shape, scene.colors.shape[-1], generator=gen).to(scene.means),
                torch.randn(*shape, 1, generator=gen).to(scene.means))
     forward = _best_time(lambda: _step(scene, backend, False), repeats, budget, clock)
-    both = _best_time(lambda: _step(scene, backend, True, weights), repeats, budget, clock)
-    peak = _peak_mb(lambda: _step(scene, backend, True, weights), scene.means.device)
+    both = _best_time(lambda: _step(scene, backend, True, weights, fixed_cameras), repeats, budget, clock)
+    peak = _peak_mb(lambda: _step(scene, backend, True, weights, fixed_cameras), scene.means.device)
     return {"fwd": forward, "fwd_bwd": both, "peak_mb": peak}
 
 
@@ -159,6 +164,7 @@ def main(
     overlap: float = 30.0,
     jit: bool = True,
     clock: str = "wall",
+    fixed_cameras: bool = False,
 ) -> list[dict]:
     """Run the grid and print the markdown tables; returns one row dict per (N, resolution, D)."""
     device = "cuda" if "cuda" in backends else "cpu"
@@ -173,8 +179,9 @@ def main(
     if device == "cuda":
         print(f"GPU: {torch.cuda.get_device_name()}; the torch backend runs on the GPU too.")
     unit = "wall-clock ms" if clock == "wall" else "ms of process CPU time (all threads added up)"
+    grads = "every input but viewmats" if fixed_cameras else "every input including viewmats"
     print(f"Scene: random_scene, overlap {overlap:g} Gaussians/pixel (alpha >= 1/255); times in {unit}, best of "
-          f"{repeats} (or of the runs within {budget:g} s).\n")
+          f"{repeats} (or of the runs within {budget:g} s); forward+backward with gradients to {grads}.\n")
     if jit and "cpu" in backends:
         cold, warm = first_call_seconds(True), first_call_seconds(False)
         print(f"numba JIT, cpu backend, float32 (fresh process, 2k Gaussians at 64x48): first forward+backward "
@@ -199,7 +206,7 @@ def main(
                 row = {"n": n, "width": width, "height": height, "channels": d,
                        "overlap": mean_overlap(scene), "mean_alpha": float(alphas.mean())}
                 for b in backends:
-                    row[b] = measure(scene, b, repeats, budget, clock)
+                    row[b] = measure(scene, b, repeats, budget, clock, fixed_cameras)
                 cells = [f"{n // 1000}k" if n % 1000 == 0 and n else str(n), f"{width}x{height}", str(d),
                          f"{row['overlap']:.0f}", f"{row['mean_alpha']:.2f}"]
                 for b in backends:
@@ -244,6 +251,8 @@ if __name__ == "__main__":
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                         help="wall-clock time, or process CPU time (robust when other processes load the machine)")
     parser.add_argument("--no-jit", action="store_true", help="skip the JIT timing subprocesses")
+    parser.add_argument("--fixed-cameras", action="store_true",
+                        help="no gradient to viewmats in forward+backward (a mapping's training render)")
     parser.add_argument("--first-call-probe", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.first_call_probe:
@@ -255,4 +264,4 @@ if __name__ == "__main__":
         torch.set_num_threads(args.threads)
         numba.set_num_threads(args.threads)
     main(args.n, args.res, args.channels, args.backends, args.repeats, args.budget, args.overlap, not args.no_jit,
-         args.clock)
+         args.clock, args.fixed_cameras)

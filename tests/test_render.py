@@ -26,16 +26,19 @@ from sgloc_colmap.render.synthetic import Scene, random_scene
 PARAMS = ("means", "quats", "scales", "opacities", "colors", "viewmats")
 
 
-def _render(scene: Scene, backend: str, requires_grad: bool = False, **kwargs):
-    """Render ``scene``; with ``requires_grad`` the returned params are fresh leaves that collect gradients."""
-    params = {k: v.detach().clone().requires_grad_(requires_grad) for k, v in scene.params().items()}
+def _render(scene: Scene, backend: str, requires_grad: bool = False, fixed: tuple[str, ...] = (), **kwargs):
+    """Render ``scene``; with ``requires_grad`` the returned params (but the ``fixed`` ones) are fresh leaves that
+    collect gradients."""
+    params = {k: v.detach().clone().requires_grad_(requires_grad and k not in fixed)
+              for k, v in scene.params().items()}
     out = rasterize(params["means"], params["quats"], params["scales"], params["opacities"], params["colors"],
                     params["viewmats"], scene.Ks, scene.width, scene.height, backend=backend, **kwargs)
     return out, params
 
 
 def _grads(scene: Scene, backend: str, seed: int = 1, **kwargs) -> dict[str, torch.Tensor]:
-    """Gradients of a random linear loss on colours and alphas, w.r.t. every input and means2d."""
+    """Gradients of a random linear loss on colours and alphas, w.r.t. every input (but ``fixed`` ones) and
+    means2d."""
     (colors, alphas, meta), params = _render(scene, backend, requires_grad=True, **kwargs)
     meta["means2d"].retain_grad()
     gen = torch.Generator().manual_seed(seed)
@@ -281,6 +284,66 @@ def test_gradient_parity_where_pixels_stop_compositing():
     assert (1.0 - alphas).min() < 1e-3  # some pixels stopped
     for name in PARAMS + ("means2d",):
         assert _rel_err(cpu[name], ref[name]) < 1e-3, name
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"rasterize_mode": "antialiased", "render_mode": "RGB+D"},
+                                    {"sh_degree": 1}])
+def test_gradient_parity_with_the_cameras_fixed(kwargs):
+    """The mapping's case: no gradient to the cameras, so the cpu backend projects with its fused kernel and its
+    analytic backward, which must give the reference's gradients to the Gaussians."""
+    scene = random_scene(1200, 72, 56, channels=3, n_cameras=2, seed=12)
+    if "sh_degree" in kwargs:
+        scene.colors = 0.3 * torch.randn(1200, 4, 3, generator=torch.Generator().manual_seed(2))
+    ref = _grads(scene, "torch", fixed=("viewmats",), **kwargs)
+    cpu = _grads(scene, "cpu", fixed=("viewmats",), **kwargs)
+    assert cpu["viewmats"] is None
+    for name in ("means", "quats", "scales", "opacities", "colors", "means2d"):
+        assert torch.isfinite(cpu[name]).all(), name
+        assert _rel_err(cpu[name], ref[name]) < 1e-3, name
+
+
+def _projection_outputs(projection) -> tuple[torch.Tensor, ...]:
+    return projection.means2d, projection.conics, projection.depths, projection.compensations
+
+
+def test_fused_projection_backward_matches_the_reference():
+    """Every output's gradient at once, float64, culled and clamped Gaussians included: behind the camera, off
+    screen (a culled Gaussian passes its depth's gradient alone), outside the Jacobian's clamped frustum, quaternions
+    not normalised."""
+    scene = random_scene(2000, 96, 72, n_cameras=2, seed=22, dtype=torch.float64)
+    scene.means[:50, 2] = -scene.means[:50, 2]
+    scene.means[50:100, 0] += 100.0
+    # off the right edge, beyond the 1.3x frustum the Jacobian's tangent is clamped to, and large enough to be seen
+    scene.means[100:150, 0] = 0.7 * scene.means[100:150, 2]
+    scene.scales[100:150] = 0.1 * scene.means[100:150, 2:]
+    scene.quats[200:250] *= 7.0
+    args = (scene.width, scene.height, 0.01, 1e3, 0.3, 0.0)
+    gen = torch.Generator().manual_seed(3)
+    grads = {}
+    for name, project in (("reference", project_gaussians), ("fused", backend_cpu.project_gaussians)):
+        leaves = [t.detach().clone().requires_grad_(True) for t in (scene.means, scene.quats, scene.scales)]
+        outputs = _projection_outputs(project(*leaves, scene.viewmats, scene.Ks, *args, compensate=True))
+        if name == "reference":
+            weights = [torch.randn(o.shape, generator=gen, dtype=o.dtype) for o in outputs]
+        sum((o * w).sum() for o, w in zip(outputs, weights)).backward()
+        grads[name] = [t.grad for t in leaves]
+    assert (project_gaussians(scene.means, scene.quats, scene.scales, scene.viewmats, scene.Ks, *args).radii[:, 100:150]
+            > 0).any()  # some of the clamped ones are on screen
+    for fused, ref, name in zip(grads["fused"], grads["reference"], ("means", "quats", "scales")):
+        assert _rel_err(fused, ref) < 1e-9, name
+    assert grads["fused"][0][:50].abs().sum() > 0  # behind the camera: the depth's gradient alone
+
+
+def test_fused_projection_gradcheck():
+    scene = random_scene(6, 32, 24, n_cameras=2, seed=23, dtype=torch.float64)
+
+    def project(means, quats, scales):
+        return _projection_outputs(backend_cpu.project_gaussians(means, quats, scales, scene.viewmats, scene.Ks,
+                                                                 scene.width, scene.height, compensate=True))
+
+    inputs = tuple(t.detach().clone().requires_grad_(True) for t in (scene.means, scene.quats, scene.scales))
+    assert (backend_cpu.project_gaussians(*inputs, scene.viewmats, scene.Ks, scene.width, scene.height).radii > 0).any()
+    assert torch.autograd.gradcheck(project, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
 def test_gradient_parity_sh():

@@ -115,9 +115,9 @@ def rasterize(
                                       tile_size, absgrad, rasterize_mode)
 
     n_cams, n = viewmats.shape[0], means.shape[0]
-    # The projection's inputs; without a gradient to any of them the cpu backend projects in one numba pass.
-    geometry_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (means, quats, scales, viewmats, Ks))
-    project = backend_cpu.project_gaussians if name == "cpu" and not geometry_grad else project_gaussians
+    # The cpu backend's fused projection has no gradient to the cameras: a pose refinement projects with autograd.
+    camera_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (viewmats, Ks))
+    project = backend_cpu.project_gaussians if name == "cpu" and not camera_grad else project_gaussians
     proj = project(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d, radius_clip,
                    compensate=rasterize_mode == "antialiased")
     if sh_degree is not None:

@@ -1,8 +1,8 @@
 """Fast CPU rasterizer: numba kernels for binning, compositing and its analytic backward pass.
 
-The projection to 2D stays in PyTorch when anything needs a gradient (camera gradients come from autograd); a
-render without one (the localizer's) projects with ``_project``, the same arithmetic fused into one pass per
-Gaussian (:func:`project_gaussians`). The 2D part:
+The projection to 2D is the reference's arithmetic fused into one pass per Gaussian (``_project``, with
+``_project_vjp`` its analytic backward to the Gaussians: :func:`project_gaussians`); where the cameras need a
+gradient (pose refinement) it stays in PyTorch, whose autograd gives them. The 2D part:
 
 1. ``_bin``: Gaussians in depth order (one stable argsort) are appended to every tile their rectangle covers,
    so each tile list comes out depth-sorted without a per-tile sort.
@@ -384,6 +384,74 @@ def _backward(xy, conic, color, opac, offsets, flat_ids, tile_order, width, heig
                 buf[gid, c] += local[j, c]
 
 
+@njit(cache=True)
+def _frustum_limits(width, height, fx, fy, cx, cy):
+    """The tangents the Jacobian's point is clamped to: 1.3x the field of view, as gsplat / 3DGS."""
+    return (cx / fx + 0.3 * (0.5 * width / fx), (width - cx) / fx + 0.3 * (0.5 * width / fx),
+            cy / fy + 0.3 * (0.5 * height / fy), (height - cy) / fy + 0.3 * (0.5 * height / fy))
+
+
+@njit(cache=True)
+def _unit_quat(quats, n):
+    """Gaussian n's quaternion, normalised (F.normalize's eps), and the inverse of its norm."""
+    qw, qx, qy, qz = float(quats[n, 0]), float(quats[n, 1]), float(quats[n, 2]), float(quats[n, 3])
+    inv = 1.0 / max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+    return qw * inv, qx * inv, qy * inv, qz * inv, inv
+
+
+@njit(cache=True)
+def _rotation(qw, qx, qy, qz):
+    """R(q) of a unit quaternion, row-major (9 values)."""
+    xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
+    wx, wy, wz = qw * qx, qw * qy, qw * qz
+    return (1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy), 2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+            2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy))
+
+
+@njit(cache=True)
+def _camera_factor(v, r, sx, sy, sz):
+    """``W R diag(s)`` (row-major, 9 values): the camera-space covariance factor F, Sigma_cam = F F^T."""
+    return (v[0, 0] * r[0] * sx + v[0, 1] * r[3] * sx + v[0, 2] * r[6] * sx,
+            v[0, 0] * r[1] * sy + v[0, 1] * r[4] * sy + v[0, 2] * r[7] * sy,
+            v[0, 0] * r[2] * sz + v[0, 1] * r[5] * sz + v[0, 2] * r[8] * sz,
+            v[1, 0] * r[0] * sx + v[1, 1] * r[3] * sx + v[1, 2] * r[6] * sx,
+            v[1, 0] * r[1] * sy + v[1, 1] * r[4] * sy + v[1, 2] * r[7] * sy,
+            v[1, 0] * r[2] * sz + v[1, 1] * r[5] * sz + v[1, 2] * r[8] * sz,
+            v[2, 0] * r[0] * sx + v[2, 1] * r[3] * sx + v[2, 2] * r[6] * sx,
+            v[2, 0] * r[1] * sy + v[2, 1] * r[4] * sy + v[2, 2] * r[7] * sy,
+            v[2, 0] * r[2] * sz + v[2, 1] * r[5] * sz + v[2, 2] * r[8] * sz)
+
+
+@njit(cache=True)
+def _to_camera(v, means, n):
+    """Gaussian n's mean in camera coordinates."""
+    px, py, pz = float(means[n, 0]), float(means[n, 1]), float(means[n, 2])
+    return (v[0, 0] * px + v[0, 1] * py + v[0, 2] * pz + v[0, 3], v[1, 0] * px + v[1, 1] * py + v[1, 2] * pz + v[1, 3],
+            v[2, 0] * px + v[2, 1] * py + v[2, 2] * pz + v[2, 3])
+
+
+@njit(cache=True)
+def _jacobian_rows(f, fx, fy, tx, ty, z):
+    """The rows u, w of ``J F`` (J the perspective Jacobian at the clamped tangents), and ``u.u``, ``u.w``, ``w.w``:
+    the 2D covariance before the low-pass."""
+    us = (fx / z * (f[0] - tx * f[6]), fx / z * (f[1] - tx * f[7]), fx / z * (f[2] - tx * f[8]))
+    ws = (fy / z * (f[3] - ty * f[6]), fy / z * (f[4] - ty * f[7]), fy / z * (f[5] - ty * f[8]))
+    return (us, ws, us[0] * us[0] + us[1] * us[1] + us[2] * us[2], us[0] * ws[0] + us[1] * ws[1] + us[2] * ws[2],
+            ws[0] * ws[0] + ws[1] * ws[1] + ws[2] * ws[2])
+
+
+@njit(cache=True)
+def _column_vjp(v, u, w, f2, g00, g01, g11, fx, fy, tx, ty, z):
+    """One column of ``J F`` (entries u, w; F's third row f2) back to that column of ``M = R diag(s)`` (3 values)
+    and its shares of the tangents' and the depth's gradients."""
+    gu = 2.0 * u * g00 + w * g01
+    gw = 2.0 * w * g11 + u * g01
+    gf0, gf1, gf2 = gu * fx / z, gw * fy / z, -(gu * fx * tx + gw * fy * ty) / z
+    return (v[0, 0] * gf0 + v[1, 0] * gf1 + v[2, 0] * gf2, v[0, 1] * gf0 + v[1, 1] * gf1 + v[2, 1] * gf2,
+            v[0, 2] * gf0 + v[1, 2] * gf1 + v[2, 2] * gf2, -gu * fx / z * f2, -gw * fy / z * f2,
+            -(gu * u + gw * w) / z)
+
+
 @njit(parallel=True, cache=True)
 def _project(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d, radius_clip,
              out_xy, out_conic, out_depth, out_radii, out_comp):
@@ -391,41 +459,18 @@ def _project(means, quats, scales, viewmats, Ks, width, height, near_plane, far_
     for cam in range(viewmats.shape[0]):
         v = viewmats[cam].astype(np.float64)
         fx, fy, cx, cy = float(Ks[cam, 0, 0]), float(Ks[cam, 1, 1]), float(Ks[cam, 0, 2]), float(Ks[cam, 1, 2])
-        lim_x_pos = (width - cx) / fx + 0.3 * (0.5 * width / fx)
-        lim_x_neg = cx / fx + 0.3 * (0.5 * width / fx)
-        lim_y_pos = (height - cy) / fy + 0.3 * (0.5 * height / fy)
-        lim_y_neg = cy / fy + 0.3 * (0.5 * height / fy)
+        lim_x_neg, lim_x_pos, lim_y_neg, lim_y_pos = _frustum_limits(width, height, fx, fy, cx, cy)
         for n in prange(means.shape[0]):
-            px, py, pz = float(means[n, 0]), float(means[n, 1]), float(means[n, 2])
-            x = v[0, 0] * px + v[0, 1] * py + v[0, 2] * pz + v[0, 3]
-            y = v[1, 0] * px + v[1, 1] * py + v[1, 2] * pz + v[1, 3]
-            z = v[2, 0] * px + v[2, 1] * py + v[2, 2] * pz + v[2, 3]
+            x, y, z = _to_camera(v, means, n)
             out_depth[cam, n] = z
             if not (near_plane < z < far_plane):
                 continue
-            qw, qx, qy, qz = float(quats[n, 0]), float(quats[n, 1]), float(quats[n, 2]), float(quats[n, 3])
-            inv = 1.0 / max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)  # F.normalize's eps
-            qw, qx, qy, qz = qw * inv, qx * inv, qy * inv, qz * inv
-            sx, sy, sz = float(scales[n, 0]), float(scales[n, 1]), float(scales[n, 2])
-            # M = R(q) diag(s): the rotation's columns scaled
-            xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
-            wx, wy, wz = qw * qx, qw * qy, qw * qz
-            m00, m01, m02 = (1 - 2 * (yy + zz)) * sx, 2 * (xy - wz) * sy, 2 * (xz + wy) * sz
-            m10, m11, m12 = 2 * (xy + wz) * sx, (1 - 2 * (xx + zz)) * sy, 2 * (yz - wx) * sz
-            m20, m21, m22 = 2 * (xz - wy) * sx, 2 * (yz + wx) * sy, (1 - 2 * (xx + yy)) * sz
+            qw, qx, qy, qz, _ = _unit_quat(quats, n)
+            f = _camera_factor(v, _rotation(qw, qx, qy, qz), float(scales[n, 0]), float(scales[n, 1]),
+                               float(scales[n, 2]))
             tx = min(max(x / z, -lim_x_neg), lim_x_pos)
             ty = min(max(y / z, -lim_y_neg), lim_y_pos)
-            c00 = c01 = c11 = 0.0
-            for k in range(3):  # column k of W M, then of J W M
-                mk0, mk1, mk2 = (m00, m10, m20) if k == 0 else ((m01, m11, m21) if k == 1 else (m02, m12, m22))
-                w0 = v[0, 0] * mk0 + v[0, 1] * mk1 + v[0, 2] * mk2
-                w1 = v[1, 0] * mk0 + v[1, 1] * mk1 + v[1, 2] * mk2
-                w2 = v[2, 0] * mk0 + v[2, 1] * mk1 + v[2, 2] * mk2
-                u = fx / z * (w0 - tx * w2)
-                w = fy / z * (w1 - ty * w2)
-                c00 += u * u
-                c11 += w * w
-                c01 += u * w
+            _, _, c00, c01, c11 = _jacobian_rows(f, fx, fy, tx, ty, z)
             det_orig = c00 * c11 - c01 * c01
             c00 += eps2d
             c11 += eps2d
@@ -442,19 +487,126 @@ def _project(means, quats, scales, viewmats, Ks, width, height, near_plane, far_
             out_comp[cam, n] = math.sqrt(max(det_orig / det, 0.0))
 
 
+@njit(parallel=True, cache=True)
+def _project_vjp(means, quats, scales, viewmats, Ks, width, height, eps2d, radii, v_xy, v_conic, v_depth, v_comp,
+                 g_means, g_quats, g_scales):
+    """The gradients of :func:`_project`'s outputs to the Gaussians (the cameras held fixed), summed over the
+    cameras into ``g_means`` [N, 3], ``g_quats`` [N, 4] and ``g_scales`` [N, 3]. As the autograd of the reference:
+    a culled Gaussian gets its depth's gradient alone, and a clamped tangent passes none."""
+    for cam in range(viewmats.shape[0]):
+        v = viewmats[cam].astype(np.float64)
+        fx, fy, cx, cy = float(Ks[cam, 0, 0]), float(Ks[cam, 1, 1]), float(Ks[cam, 0, 2]), float(Ks[cam, 1, 2])
+        lim_x_neg, lim_x_pos, lim_y_neg, lim_y_pos = _frustum_limits(width, height, fx, fy, cx, cy)
+        for n in prange(means.shape[0]):
+            gx, gy, gz = 0.0, 0.0, float(v_depth[cam, n])
+            if radii[cam, n] > 0:
+                x, y, z = _to_camera(v, means, n)
+                qw, qx, qy, qz, inv_norm = _unit_quat(quats, n)
+                sx, sy, sz = float(scales[n, 0]), float(scales[n, 1]), float(scales[n, 2])
+                r = _rotation(qw, qx, qy, qz)
+                f = _camera_factor(v, r, sx, sy, sz)
+                tx_raw, ty_raw = x / z, y / z
+                tx = min(max(tx_raw, -lim_x_neg), lim_x_pos)
+                ty = min(max(ty_raw, -lim_y_neg), lim_y_pos)
+                us, ws, c00, c01, c11 = _jacobian_rows(f, fx, fy, tx, ty, z)
+                det_orig = c00 * c11 - c01 * c01
+                c00 += eps2d
+                c11 += eps2d
+                det = c00 * c11 - c01 * c01
+                # conic = (c11, -c01, c00) / det
+                ga, gb, gc = float(v_conic[cam, n, 0]), float(v_conic[cam, n, 1]), float(v_conic[cam, n, 2])
+                g_det = -(ga * c11 - gb * c01 + gc * c00) / (det * det)
+                g00, g11, g01 = gc / det, ga / det, -gb / det
+                ratio = det_orig / det
+                if ratio > 0.0:  # compensation sqrt(det_orig / det), clamped at 0 as the reference
+                    g_ratio = float(v_comp[cam, n]) * 0.5 / math.sqrt(ratio)
+                    g_orig = g_ratio / det
+                    g_det -= g_ratio * ratio / det
+                    g00 += g_orig * (c11 - eps2d)
+                    g11 += g_orig * (c00 - eps2d)
+                    g01 -= 2.0 * g_orig * c01
+                g00 += g_det * c11
+                g11 += g_det * c00
+                g01 -= 2.0 * g_det * c01
+                # the columns of J F back to those of M (a*, b*, c*), the tangents and the depth
+                a0, a1, a2, g_tx, g_ty, g_z = _column_vjp(v, us[0], ws[0], f[6], g00, g01, g11, fx, fy, tx, ty, z)
+                b0, b1, b2, h_tx, h_ty, h_z = _column_vjp(v, us[1], ws[1], f[7], g00, g01, g11, fx, fy, tx, ty, z)
+                c0, c1, c2, k_tx, k_ty, k_z = _column_vjp(v, us[2], ws[2], f[8], g00, g01, g11, fx, fy, tx, ty, z)
+                g_tx, g_ty, gz = g_tx + h_tx + k_tx, g_ty + h_ty + k_ty, gz + g_z + h_z + k_z
+                if -lim_x_neg <= tx_raw <= lim_x_pos:
+                    gx += g_tx / z
+                    gz -= g_tx * tx_raw / z
+                if -lim_y_neg <= ty_raw <= lim_y_pos:
+                    gy += g_ty / z
+                    gz -= g_ty * ty_raw / z
+                gmx, gmy = float(v_xy[cam, n, 0]), float(v_xy[cam, n, 1])
+                gx += gmx * fx / z
+                gy += gmy * fy / z
+                gz -= (gmx * fx * x + gmy * fy * y) / (z * z)
+                # M = R diag(s)
+                g_scales[n, 0] += a0 * r[0] + a1 * r[3] + a2 * r[6]
+                g_scales[n, 1] += b0 * r[1] + b1 * r[4] + b2 * r[7]
+                g_scales[n, 2] += c0 * r[2] + c1 * r[5] + c2 * r[8]
+                g00r, g01r, g02r = a0 * sx, b0 * sy, c0 * sz  # R's gradient, row-major
+                g10r, g11r, g12r = a1 * sx, b1 * sy, c1 * sz
+                g20r, g21r, g22r = a2 * sx, b2 * sy, c2 * sz
+                # R(q) of the unit quaternion, then the normalisation
+                gqw = 2.0 * (-qz * g01r + qy * g02r + qz * g10r - qx * g12r - qy * g20r + qx * g21r)
+                gqx = 2.0 * (qy * g01r + qz * g02r + qy * g10r - 2 * qx * g11r - qw * g12r + qz * g20r + qw * g21r
+                             - 2 * qx * g22r)
+                gqy = 2.0 * (-2 * qy * g00r + qx * g01r + qw * g02r + qx * g10r + qz * g12r - qw * g20r + qz * g21r
+                             - 2 * qy * g22r)
+                gqz = 2.0 * (-2 * qz * g00r - qw * g01r + qx * g02r + qw * g10r - 2 * qz * g11r + qy * g12r
+                             + qx * g20r + qy * g21r)
+                dot = qw * gqw + qx * gqx + qy * gqy + qz * gqz
+                g_quats[n, 0] += (gqw - qw * dot) * inv_norm
+                g_quats[n, 1] += (gqx - qx * dot) * inv_norm
+                g_quats[n, 2] += (gqy - qy * dot) * inv_norm
+                g_quats[n, 3] += (gqz - qz * dot) * inv_norm
+            for i in range(3):  # means_c = W p + t
+                g_means[n, i] += v[0, i] * gx + v[1, i] * gy + v[2, i] * gz
+
+
+class _ProjectGaussians(torch.autograd.Function):
+    """:func:`_project` with :func:`_project_vjp` as its backward (gradients to the Gaussians only)."""
+
+    @staticmethod
+    def forward(ctx, means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int,
+                height: int, near_plane: float, far_plane: float, eps2d: float,
+                radius_clip: float) -> tuple[Tensor, ...]:
+        c, n = viewmats.shape[0], means.shape[0]
+        dtype = means.dtype
+        arrays = [t.detach().contiguous().numpy() for t in (means, quats, scales, viewmats, Ks)]
+        xy, conic = torch.zeros(c, n, 2, dtype=dtype), torch.zeros(c, n, 3, dtype=dtype)
+        depth, comp = torch.zeros(c, n, dtype=dtype), torch.zeros(c, n, dtype=dtype)
+        radii = torch.zeros(c, n, dtype=torch.int32)
+        _project(*arrays, width, height, float(near_plane), float(far_plane), float(eps2d), float(radius_clip),
+                 xy.numpy(), conic.numpy(), depth.numpy(), radii.numpy(), comp.numpy())
+        ctx.mark_non_differentiable(radii)
+        if any(ctx.needs_input_grad[:3]):
+            ctx.save_for_backward(means, quats, scales, viewmats, Ks, radii)
+            ctx.image = (width, height, float(eps2d))
+        return xy, conic, depth, radii, comp
+
+    @staticmethod
+    def backward(ctx, v_xy: Tensor, v_conic: Tensor, v_depth: Tensor, _v_radii: Tensor, v_comp: Tensor):
+        means, quats, scales, viewmats, Ks, radii = ctx.saved_tensors
+        arrays = [t.detach().contiguous().numpy() for t in (means, quats, scales, viewmats, Ks)]
+        grads = [np.zeros(t.shape) for t in (means, quats, scales)]
+        _project_vjp(*arrays, *ctx.image, radii.numpy(),
+                     *(g.detach().contiguous().numpy() for g in (v_xy, v_conic, v_depth, v_comp)), *grads)
+        g_means, g_quats, g_scales = (torch.from_numpy(g).to(means.dtype) for g in grads)
+        return g_means, g_quats, g_scales, None, None, None, None, None, None, None, None
+
+
 def project_gaussians(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int,
                       height: int, near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3,
                       radius_clip: float = 0.0, compensate: bool = False) -> Projection:
-    """:func:`sgloc_colmap.render.projection.project_gaussians` without gradients (same arguments, shapes and
-    culling; float64 inside, so values differ from the float32 reference by its round-off)."""
-    c, n = viewmats.shape[0], means.shape[0]
-    dtype = means.dtype
-    arrays = [t.detach().contiguous().numpy() for t in (means, quats, scales, viewmats, Ks)]
-    xy, conic = torch.zeros(c, n, 2, dtype=dtype), torch.zeros(c, n, 3, dtype=dtype)
-    depth, comp = torch.zeros(c, n, dtype=dtype), torch.zeros(c, n, dtype=dtype)
-    radii = torch.zeros(c, n, dtype=torch.int32)
-    _project(*arrays, width, height, float(near_plane), float(far_plane), float(eps2d), float(radius_clip),
-             xy.numpy(), conic.numpy(), depth.numpy(), radii.numpy(), comp.numpy())
+    """:func:`sgloc_colmap.render.projection.project_gaussians` fused into one pass per Gaussian, differentiable
+    w.r.t. means, quats and scales, not the cameras (same arguments, shapes and culling; float64 inside, so values
+    differ from the float32 reference by its round-off)."""
+    xy, conic, depth, radii, comp = _ProjectGaussians.apply(means, quats, scales, viewmats, Ks, width, height,
+                                                            near_plane, far_plane, eps2d, radius_clip)
     cam_centres = torch.linalg.inv(viewmats.detach())[:, :3, 3]
     return Projection(means2d=xy, conics=conic, depths=depth, radii=radii, cam_centres=cam_centres,
                       compensations=comp if compensate else None)
