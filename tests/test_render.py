@@ -344,6 +344,9 @@ def test_fused_projection_gradcheck():
     inputs = tuple(t.detach().clone().requires_grad_(True) for t in (scene.means, scene.quats, scene.scales))
     assert (backend_cpu.project_gaussians(*inputs, scene.viewmats, scene.Ks, scene.width, scene.height).radii > 0).any()
     assert torch.autograd.gradcheck(project, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    with pytest.raises(ValueError, match="no gradient to viewmats"):  # never a silently missing camera gradient
+        backend_cpu.project_gaussians(*inputs, scene.viewmats.clone().requires_grad_(True), scene.Ks, scene.width,
+                                      scene.height)
 
 
 def test_gradient_parity_sh():

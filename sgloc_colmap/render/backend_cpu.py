@@ -605,6 +605,9 @@ def project_gaussians(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Te
     """:func:`sgloc_colmap.render.projection.project_gaussians` fused into one pass per Gaussian, differentiable
     w.r.t. means, quats and scales, not the cameras (same arguments, shapes and culling; float64 inside, so values
     differ from the float32 reference by its round-off)."""
+    if torch.is_grad_enabled() and (viewmats.requires_grad or Ks.requires_grad):
+        raise ValueError("backend_cpu.project_gaussians gives no gradient to viewmats or Ks: project with "
+                         "sgloc_colmap.render.projection.project_gaussians")
     xy, conic, depth, radii, comp = _ProjectGaussians.apply(means, quats, scales, viewmats, Ks, width, height,
                                                             near_plane, far_plane, eps2d, radius_clip)
     cam_centres = torch.linalg.inv(viewmats.detach())[:, :3, 3]
